@@ -5,26 +5,40 @@ the next step under ``"next"`` (added by TorchRL itself), and per-step flags
 (``done``, ``terminated``, ``truncated``) at the root.
 
 Nested keys are tuples, as TensorDict expects.
+The environment-facing keys are TorchRL's own VLA schema (``torchrl.data.vla.schema``:
+``("observation", "image")``, ``("observation", "state")``, ``"language_instruction"``,
+``"action"``), imported from there so a TorchRL VLA policy or dataset tool reads our
+TensorDicts unchanged.
 """
 
 from __future__ import annotations
 
+from torchrl.data.vla.schema import (
+    ACTION_CHUNK_KEY,
+    ACTION_IS_PAD_KEY,
+    ACTION_KEY,
+    IMAGE_KEY,
+    INSTRUCTION_KEY,
+    STATE_KEY,
+)
+
 # --- environment ----------------------------------------------------------
 OBSERVATION = "observation"
-#: Camera image, uint8 ``[3, H, W]`` (channels first, as TorchRL pixel keys).
-IMAGE = (OBSERVATION, "image", "agentview")
+#: Agent-view camera image, uint8 ``[3, H, W]`` (channels first). TorchRL's schema allows
+#: ``IMAGE_KEY`` to be a sub-tensordict keyed by camera name; ours is, with one camera.
+IMAGE = (*IMAGE_KEY, "agentview") if isinstance(IMAGE_KEY, tuple) else (IMAGE_KEY, "agentview")
 #: Low-dimensional state, float32 ``[S]``: gripper position (3), gripper width (1),
 #: then a fixed slot per object of the suite (position (3) + yaw as sin/cos (2)),
 #: then articulated joints (drawer slide, button).
-STATE = (OBSERVATION, "state")
+STATE = STATE_KEY
 #: Optical flow from the previous frame to this one, float32 ``[2, H, W]`` (dx, dy in pixels).
 FLOW = (OBSERVATION, "flow")
 #: Natural-language instruction of the episode (``NonTensor`` string).
-INSTRUCTION = "language_instruction"
+INSTRUCTION = INSTRUCTION_KEY
 #: Index of the skill inside its suite (int64 ``[1]``); bookkeeping only, never a policy input
 #: for the prompt-based methods.
 SKILL_ID = "skill_id"
-ACTION = "action"
+ACTION = ACTION_KEY
 REWARD = "reward"
 SUCCESS = "success"
 DONE = "done"
@@ -45,6 +59,13 @@ PROMPT = "prompt"
 #: Pool weights ``alpha``, float32 ``[M]``.
 PROMPT_WEIGHTS = "prompt_weights"
 #: Full predicted action chunk, float32 ``[horizon, A]``.
-ACTION_CHUNK = "action_chunk"
+ACTION_CHUNK = ACTION_CHUNK_KEY
+#: Boolean ``[horizon]``: True where a window's action step is padding past the episode end.
+ACTION_IS_PAD = ACTION_IS_PAD_KEY
 #: Observation history for the diffusion actor, ``[n_obs_steps, S]``.
 STATE_HISTORY = (OBSERVATION, "state_history")
+
+# --- evaluation -----------------------------------------------------------
+#: Seed of the initial state of the running evaluation episode, int64 ``[1]``; written by
+#: :class:`ppl_rl.evaluation.EpisodeSeeder` so every collected trajectory names its initial state.
+EPISODE_SEED = "episode_seed"

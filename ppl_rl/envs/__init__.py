@@ -1,0 +1,71 @@
+"""The embedded MuJoCo skill suite: scene, skills, scripted experts and the TorchRL env.
+
+Example:
+    >>> from ppl_rl.envs import get_suite, make_env, make_expert
+    >>> suite = get_suite("tabletop")
+    >>> env = make_env(skill=suite.pretrain_skills[0], image_size=64)
+    >>> td = env.rollout(20, policy=make_expert(env, seed=0))
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ppl_rl.envs.expert import ScriptedExpert, make_expert
+from ppl_rl.envs.lighting import LIGHT_PRESETS, LIGHT_SCHEDULES, LightingSchedule, valid_lighting
+from ppl_rl.envs.skills import Phase, SkillSpec
+from ppl_rl.envs.suites import Suite, get_suite, list_suites
+from ppl_rl.envs.tabletop import ACTION_DIM, TabletopEnv
+
+
+def make_env(
+    suite: str = "tabletop",
+    skill: str = "grasp_cube",
+    image_size: int = 64,
+    lighting: str = "warm",
+    render: bool = True,
+    seed: int | None = None,
+    device: str | torch.device = "cpu",
+) -> TabletopEnv:
+    """Builds the TorchRL env of one skill of a suite.
+
+    Args:
+        suite: suite name (see :func:`list_suites`). Defaults to ``"tabletop"``.
+        skill: skill name within the suite. Defaults to ``"grasp_cube"``.
+        image_size: rendered image height and width. Defaults to 64.
+        lighting: a preset (``warm``, ``cold``, ``dark``) or an in-episode schedule
+            (``warm->cold``, ``warm->cold->dark``). Defaults to ``"warm"``.
+        render: whether to render the agentview image. Defaults to ``True``.
+        seed: seed of the initial-state generator. Defaults to ``None`` (seed 0).
+        device: device of the output tensors. Defaults to ``"cpu"``.
+
+    Returns:
+        A :class:`TabletopEnv` with batch size ``[]``.
+
+    Raises:
+        KeyError: unknown suite or skill (the message lists the valid names).
+        ValueError: unknown lighting (the message lists the valid values).
+    """
+    if lighting not in LIGHT_SCHEDULES:
+        raise ValueError(f"Unknown lighting {lighting!r}; valid values are {valid_lighting()}.")
+    spec = get_suite(suite).skill(skill)
+    return TabletopEnv(spec, image_size=image_size, lighting=lighting, render=render, seed=seed,
+                       device=device, suite_name=suite)
+
+
+__all__ = [
+    "ACTION_DIM",
+    "LIGHT_PRESETS",
+    "LIGHT_SCHEDULES",
+    "LightingSchedule",
+    "Phase",
+    "ScriptedExpert",
+    "SkillSpec",
+    "Suite",
+    "TabletopEnv",
+    "get_suite",
+    "list_suites",
+    "make_env",
+    "make_expert",
+    "valid_lighting",
+]

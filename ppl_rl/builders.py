@@ -1,0 +1,86 @@
+"""Builders shared by the recipes: envs with the policy's transforms, datasets, optimisers."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+from torchrl.envs import CatFrames, Compose, InitTracker, TransformedEnv, UnsqueezeTransform
+
+from ppl_rl import keys
+from ppl_rl.config import Config
+
+_STATE_STEP = (keys.OBSERVATION, "_state_step")
+
+
+def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_flow: bool = True,
+                    render: bool = True) -> TransformedEnv:
+    """The skill's env with the transforms every policy here expects.
+
+    ``InitTracker`` (``is_init``, which resets the actor's action queue), the optical-flow transform
+    (``FLOW``; same backend and image size as the demonstrations), and a ``CatFrames`` history of
+    the state (``STATE_HISTORY`` ``[n_obs_steps, S]``, the first frame repeated after a reset, as
+    the demonstration windows are padded).
+
+    Args:
+        cfg: the experiment configuration (suite, image size, lighting, flow backend, n_obs_steps).
+        skill: skill name.
+        lighting: override of ``cfg.env.lighting`` (robustness evaluation).
+        with_flow: add the flow transform (needed by the text-flow prompt query).
+        render: render images (required for flow).
+    """
+    from ppl_rl.envs import make_env
+    from ppl_rl.modules.flow import OpticalFlowTransform
+
+    env = make_env(suite=cfg.env.suite, skill=skill, image_size=cfg.env.image_size,
+                   lighting=lighting or cfg.env.lighting, render=render or with_flow)
+    transforms = [InitTracker()]
+    if with_flow:
+        transforms.append(OpticalFlowTransform(backend=cfg.data.flow_backend))
+    transforms += [
+        UnsqueezeTransform(dim=-2, in_keys=[keys.STATE], out_keys=[_STATE_STEP]),
+        CatFrames(N=cfg.policy.n_obs_steps, dim=-2, in_keys=[_STATE_STEP], out_keys=[keys.STATE_HISTORY]),
+    ]
+    return TransformedEnv(env, Compose(*transforms))
+
+
+def make_text_encoder(cfg: Config):
+    """The frozen text encoder named by ``cfg.text_encoder`` (``auto``: CLIP, else MiniLM)."""
+    from ppl_rl.modules.text import TextEmbedding
+
+    return TextEmbedding(encoder=cfg.text_encoder, model=cfg.text_model, device=cfg.device)
+
+
+def demo_root(cfg: Config, run_dir: Path) -> Path:
+    """Where a run's demonstrations live.
+
+    Runs of a sweep that agree on the data settings share one folder (``<runs>/demos/<tag>``) so
+    that every method trains on the same demonstrations.
+    """
+    if cfg.data.root:
+        return Path(cfg.data.root)
+    tag = (f"{cfg.env.suite}_img{cfg.env.image_size}_{cfg.env.lighting}_pre{cfg.data.pretrain_episodes}"
+           f"_life{cfg.data.lifelong_episodes}_seed{cfg.data.seed}_{cfg.data.flow_backend}")
+    return run_dir.parent / "demos" / tag.replace("->", "-")
+
+
+def make_optimizer(groups: Sequence[dict[str, Any]], cfg: Config, total_steps: int):
+    """AdamW over the strategy's parameter groups and a warm-up + cosine schedule (diffusers')."""
+    from diffusers.optimization import get_cosine_schedule_with_warmup
+
+    groups = [g for g in groups if g["params"]]
+    if not groups:
+        raise ValueError("nothing to train: the strategy returned no trainable parameter")
+    optimizer = torch.optim.AdamW(groups, weight_decay=cfg.train.weight_decay)
+    warmup = min(cfg.train.warmup_steps, max(total_steps // 10, 0))
+    scheduler = get_cosine_schedule_with_warmup(optimizer, warmup, max(total_steps, 1))
+    return optimizer, scheduler
+
+
+def segment_bounds(total_steps: int, n_segments: int) -> list[tuple[int, int]]:
+    """Splits ``total_steps`` into ``n_segments`` contiguous ``[start, end)`` ranges."""
+    n = max(1, min(n_segments, total_steps))
+    edges = [math.floor(i * total_steps / n) for i in range(n + 1)]
+    return list(zip(edges[:-1], edges[1:]))

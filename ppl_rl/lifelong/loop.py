@@ -1,0 +1,365 @@
+"""The experiment: demonstrations, multi-skill pre-training, the lifelong sequence, evaluation.
+
+Every method runs through :class:`LifelongExperiment` with the same data, step budget and
+evaluation protocol; only the :class:`~ppl_rl.lifelong.strategies.Strategy` differs.
+
+Stages and the journal (``state.json`` of the :class:`~ppl_rl.rundir.RunDir`):
+
+- ``demos``: demonstrations of every skill (collected when missing, shared across runs);
+- ``pretrain/seg<j>``: pre-training in ``eval.checkpoints_per_stage`` segments, a checkpoint
+  after each; ``pretrain/eval``: the pre-training skills evaluated with the final (EMA) weights;
+- ``stage<k>/seg<j>``: lifelong stage ``k``; after each segment the stage's skill is evaluated
+  (the FWT checkpoints) and the best checkpoint is kept; ``stage<k>/eval``: with the best
+  checkpoint, every earlier skill is evaluated (BWT), in each prompt mode.
+
+A run stopped anywhere (``kill -9`` included) resumes from the last finished segment: model,
+EMA, optimiser, schedule, sampler and RNG states are in the segment checkpoint, so the resumed
+run computes the same numbers as an uninterrupted one on the same machine.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from ppl_rl import __version__, keys
+from ppl_rl.builders import demo_root, make_optimizer, make_policy_env, make_text_encoder, segment_bounds
+from ppl_rl.config import Config, to_dict
+from ppl_rl.lifelong.strategies import Strategy, make_strategy
+
+log = logging.getLogger(__name__)
+
+
+def default_run_dir(cfg: Config) -> Path:
+    return Path("runs") / f"{cfg.method}_{cfg.profile}_seed{cfg.seed}"
+
+
+class LifelongExperiment:
+    """One method's full run, resumable.
+
+    Args:
+        cfg: the experiment configuration (``load_config``).
+        resume: continue an existing run folder with the same configuration (default).
+        overwrite: delete an existing run folder first. Never implied.
+        progress: show progress bars.
+
+    Example:
+        >>> from ppl_rl.config import load_config
+        >>> exp = LifelongExperiment(load_config(["profile=smoke", "run_dir=/tmp/ppl_smoke"]))  # doctest: +SKIP
+        >>> results = exp.run()  # doctest: +SKIP
+    """
+
+    def __init__(self, cfg: Config, resume: bool = True, overwrite: bool = False, progress: bool = True) -> None:
+        from ppl_rl.envs import get_suite
+        from ppl_rl.loggers import make_logger
+        from ppl_rl.rundir import RunDir
+
+        self.cfg = cfg
+        self.progress = progress
+        self.path = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
+        self.suite = get_suite(cfg.env.suite)
+        self.pretrain_skills = list(cfg.data.pretrain_skills) or list(self.suite.pretrain_skills)
+        self.lifelong_skills = list(cfg.data.lifelong_skills) or list(self.suite.lifelong_skills)
+        for name in self.pretrain_skills + self.lifelong_skills:
+            self.suite.skill(name)  # unknown skill: error listing the valid ones
+        overlap = set(self.pretrain_skills) & set(self.lifelong_skills)
+        if overlap:
+            raise ValueError(f"skills {sorted(overlap)} are both pre-training and lifelong skills")
+        self.skill_ids = {s: self.suite.skill(s).index for s in self.pretrain_skills + self.lifelong_skills}
+        self.run = RunDir(self.path, to_dict(cfg), resume=resume, overwrite=overwrite)
+        self.logger = make_logger(cfg.logger, self.path, self.path.name, to_dict(cfg), wandb_mode=cfg.wandb_mode)
+        self.demo_root = demo_root(cfg, self.path)
+        self.text = None
+        self.strategy: Strategy | None = None
+        self.datasets: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ data
+    def _ensure_demos(self) -> None:
+        from ppl_rl.data.collect import collect_demos
+        from ppl_rl.data.storage import read_meta, skill_dir
+
+        cfg = self.cfg
+        wanted = [(s, cfg.data.pretrain_episodes) for s in self.pretrain_skills]
+        wanted += [(s, cfg.data.lifelong_episodes) for s in self.lifelong_skills]
+        for skill, n in wanted:
+            folder = skill_dir(self.demo_root, cfg.env.suite, skill)
+            if (folder / "meta.json").exists():
+                meta = read_meta(folder)
+                if int(meta["n_episodes"]) != n:
+                    raise ValueError(f"{folder} holds {meta['n_episodes']} episodes, the config asks for {n}; "
+                                     "point data.root elsewhere or remove the folder")
+                continue
+            collect_demos(suite=cfg.env.suite, skills=[skill], episodes=n, image_size=cfg.env.image_size,
+                          seed=cfg.data.seed, out=self.demo_root, lighting=cfg.env.lighting,
+                          flow_backend=cfg.data.flow_backend, overwrite=False)
+        self.run.mark_done("demos", {"root": str(self.demo_root)})
+
+    def _dataset(self, skill: str):
+        from ppl_rl.data.dataset import DemoDataset
+
+        if skill not in self.datasets:
+            self.datasets[skill] = DemoDataset(
+                self.demo_root, skill, n_obs_steps=self.cfg.policy.n_obs_steps, horizon=self.cfg.policy.horizon,
+                text_encoder=self.text, suite=self.cfg.env.suite, seed=self.cfg.seed * 7919 + self.skill_ids[skill],
+            )
+        return self.datasets[skill]
+
+    # ------------------------------------------------------------------ evaluation
+    def _evaluate(self, skill: str, mode: str, episodes: int | None = None, lighting: str | None = None):
+        from ppl_rl.evaluation import evaluate_policy
+
+        cfg = self.cfg
+        sid = self.skill_ids[skill]
+        policy = self.strategy.eval_policy(self.text, skill, sid, mode=mode, seed=cfg.eval.seed + sid)
+        env = make_policy_env(cfg, skill, lighting=lighting, with_flow=self._needs_flow())
+        try:
+            return evaluate_policy(policy, env, episodes or cfg.eval.episodes, seed=cfg.eval.seed, skill=sid,
+                                   progress=self.progress, desc=f"eval {skill} ({mode})")
+        finally:
+            env.close()
+
+    def _needs_flow(self) -> bool:
+        q = getattr(self.strategy, "query", None)
+        return bool(q is not None and q.uses_flow)
+
+    def _modes(self) -> list[str]:
+        return list(self.cfg.prompt.modes) if self.strategy.uses_prompts else ["open"]
+
+    # ------------------------------------------------------------------ training
+    def _train_phase(self, name: str, groups, sampler, total_steps: int, eval_skill: str | None) -> dict:
+        """Trains one phase in checkpointed segments; returns ``{"history", "best_segment"}``."""
+        from ppl_rl.modules.actor import EMA
+
+        cfg, s = self.cfg, self.strategy
+        optimizer, scheduler = make_optimizer(groups, cfg, total_steps)
+        ema = EMA(s.modules, decay=cfg.policy.ema_decay)
+        bounds = segment_bounds(total_steps, cfg.eval.checkpoints_per_stage)
+        history: list[dict] = []
+        best = (-1.0, -1)
+        start_seg = 0
+        last = f"{name}_last"
+        if self.run.has_checkpoint(last):
+            ck = self.run.load_checkpoint(last)
+            s.modules.load_state_dict(ck["modules"])
+            ema.load_state_dict(ck["ema"])
+            optimizer.load_state_dict(ck["optimizer"])
+            scheduler.load_state_dict(ck["scheduler"])
+            sampler.load_state_dict(ck["sampler"])
+            torch.set_rng_state(ck["rng"])
+            history, best, start_seg = ck["history"], tuple(ck["best"]), ck["segment"] + 1
+        s.modules.train()
+        bar = tqdm(total=total_steps, initial=bounds[start_seg][0] if start_seg < len(bounds) else total_steps,
+                   desc=f"train {name}", disable=not self.progress, leave=False)
+        for seg in range(start_seg, len(bounds)):
+            t0 = time.perf_counter()
+            for step in range(*bounds[seg]):
+                batch = sampler.sample(cfg.train.batch_size)
+                out = s.loss(batch)
+                loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                params = [p for g in optimizer.param_groups for p in g["params"]]
+                torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                ema.update()
+                bar.update(1)
+                if step % 50 == 0 or step == total_steps - 1:
+                    self.logger.log_scalar(f"train/{name}/loss", float(loss), step=step)
+                    bar.set_postfix(loss=f"{float(loss):.4f}")
+            record: dict[str, Any] = {"segment": seg, "step": bounds[seg][1], "train_s": time.perf_counter() - t0,
+                                      "loss": float(loss)}
+            if eval_skill is not None:
+                with ema.average_parameters(s.modules):
+                    res = self._evaluate(eval_skill, "open")
+                    if res.success_rate > best[0]:
+                        best = (res.success_rate, seg)
+                        self.run.save_checkpoint(f"{name}_best", {"modules": s.modules.state_dict()})
+                record["eval"] = res.to_dict()
+                self.logger.log_scalar(f"eval/{name}/{eval_skill}", res.success_rate, step=bounds[seg][1])
+            history.append(record)
+            self.logger.log_scalar(f"time/{name}/segment_s", record["train_s"], step=bounds[seg][1])
+            self.run.save_checkpoint(last, {
+                "modules": s.modules.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(), "sampler": sampler.state_dict(), "rng": torch.get_rng_state(),
+                "history": history, "best": list(best), "segment": seg,
+            })
+            self.run.mark_done(f"{name}/seg{seg}", record)
+        bar.close()
+        # The phase's result: the best FWT checkpoint, or the final EMA weights for pre-training.
+        if eval_skill is not None:
+            s.modules.load_state_dict(self.run.load_checkpoint(f"{name}_best")["modules"])
+        else:
+            ema.copy_to(s.modules)
+        s.modules.eval()
+        return {"history": history, "best_segment": best[1], "best_success": best[0],
+                "train_s": sum(h["train_s"] for h in history)}
+
+    # ------------------------------------------------------------------ the run
+    def run_all(self) -> dict:
+        """Runs (or resumes) every stage and writes ``results.json``; returns the results."""
+        from ppl_rl.data.dataset import compute_stats, make_replay_subset, MultiSkillDataset
+
+        cfg = self.cfg
+        t_start = time.perf_counter()
+        torch.manual_seed(cfg.seed)
+        self.text = make_text_encoder(cfg)
+        if not self.run.is_done("demos"):
+            self._ensure_demos()
+        pre_ds = [self._dataset(sk) for sk in self.pretrain_skills]
+        stats = compute_stats(pre_ds)
+        adim = pre_ds[0].action_dim
+        # Actions are bounded by the env's action spec: normalise with those bounds (not the
+        # pre-training data's range), so that later skills' actions are never out of range.
+        stats[keys.ACTION] = dict(stats[keys.ACTION], min=-torch.ones(adim), max=torch.ones(adim))
+        self.strategy = make_strategy(cfg, pre_ds[0].state_dim, adim, self.text.embed_dim, stats)
+        s = self.strategy
+        stage_info: list[dict] = []
+
+        # --- pre-training
+        groups = s.setup_pretrain()
+        params_pre = s.trainable_parameters()
+        if self.run.has_checkpoint("pretrain_final"):
+            s.modules.load_state_dict(self.run.load_checkpoint("pretrain_final")["modules"])
+            phase = self.run.payload("pretrain/train")
+        else:
+            sampler = MultiSkillDataset.from_datasets(pre_ds, seed=cfg.seed)
+            phase = self._train_phase("pretrain", groups, sampler, cfg.train.pretrain_steps, None)
+            self.run.save_checkpoint("pretrain_final", {"modules": s.modules.state_dict()})
+            self.run.mark_done("pretrain/train", phase)
+        for sk in self.pretrain_skills:
+            s.register_skill(sk, self.skill_ids[sk])
+        if self.run.is_done("pretrain/eval"):
+            pre_eval = self.run.payload("pretrain/eval")
+        else:
+            pre_eval = {sk: self._evaluate(sk, "open").to_dict() for sk in self.pretrain_skills}
+            self.run.mark_done("pretrain/eval", pre_eval)
+        stage_info.append({"stage": 0, "name": "pretrain", "skills": self.pretrain_skills,
+                           "trainable_parameters": params_pre, "train_s": phase["train_s"]})
+
+        # --- lifelong stages
+        stage_evals: list[dict] = []
+        if s.lifelong:
+            replay = []
+            if cfg.method == "er":
+                replay = [make_replay_subset(d, cfg.baseline.er_episodes_per_skill, seed=cfg.seed) for d in pre_ds]
+            for k, skill in enumerate(self.lifelong_skills, start=1):
+                sid = self.skill_ids[skill]
+                name = f"stage{k}"
+                groups = s.setup_stage(k, skill, sid)
+                n_params = s.trainable_parameters()
+                current = self._dataset(skill)
+                if self.run.has_checkpoint(f"{name}_final"):
+                    s.modules.load_state_dict(self.run.load_checkpoint(f"{name}_final")["modules"])
+                    phase = self.run.payload(f"{name}/train")
+                else:
+                    sampler = s.train_data(k, skill, current, replay)
+                    phase = self._train_phase(name, groups, sampler, cfg.train.lifelong_steps, skill)
+                    self.run.save_checkpoint(f"{name}_final", {"modules": s.modules.state_dict()})
+                    self.run.mark_done(f"{name}/train", phase)
+                s.register_skill(skill, sid)
+                if cfg.method == "er":
+                    replay.append(make_replay_subset(current, cfg.baseline.er_episodes_per_skill, seed=cfg.seed))
+                if self.run.is_done(f"{name}/eval"):
+                    ev = self.run.payload(f"{name}/eval")
+                else:
+                    earlier = self.pretrain_skills + self.lifelong_skills[: k - 1]
+                    ev = {m: {sk: self._evaluate(sk, m).to_dict() for sk in earlier} for m in self._modes()}
+                    self.run.mark_done(f"{name}/eval", ev)
+                stage_evals.append(ev)
+                info = {"stage": k, "name": name, "skills": [skill], "trainable_parameters": n_params,
+                        "train_s": phase["train_s"], "best_segment": phase["best_segment"],
+                        "checkpoints": [h["eval"] for h in phase["history"]]}
+                if cfg.method == "er":
+                    info["replay_bytes"] = int(sum(r.nbytes() for r in replay))
+                stage_info.append(info)
+
+        results = self._results(pre_eval, stage_info, stage_evals, time.perf_counter() - t_start)
+        self._write_outputs(results)
+        return results
+
+    # ------------------------------------------------------------------ results
+    def _results(self, pre_eval: dict, stage_info: list[dict], stage_evals: list[dict], wall_s: float) -> dict:
+        from ppl_rl.lifelong.metrics import SuccessMatrix
+        from ppl_rl.results import RESULTS_SCHEMA_VERSION
+
+        cfg, s = self.cfg, self.strategy
+        pre_success = {sk: pre_eval[sk]["success_rate"] for sk in self.pretrain_skills}
+        out: dict[str, Any] = {
+            "schema_version": RESULTS_SCHEMA_VERSION,
+            "package_version": __version__,
+            "method": cfg.method,
+            "config": to_dict(cfg),
+            "text_encoder": self.text.describe(),
+            "suite": cfg.env.suite,
+            "skills": {"pretrain": self.pretrain_skills, "lifelong": self.lifelong_skills},
+            "pretrain": {"per_skill": pre_eval, "success": pre_success,
+                         "mean": float(sum(pre_success.values()) / len(pre_success))},
+            "stages": stage_info,
+            "structure": s.structure(),
+            "eval": {"episodes": cfg.eval.episodes, "seed": cfg.eval.seed,
+                     "checkpoints_per_stage": cfg.eval.checkpoints_per_stage},
+            "wall_time_s": wall_s,
+            "lifelong": {},
+        }
+        if not stage_evals:
+            return out
+        life = self.lifelong_skills
+        fwt = {sk: stage_info[k + 1]["checkpoints"][stage_info[k + 1]["best_segment"]]["success_rate"]
+               for k, sk in enumerate(life)}
+        ckpts = {sk: [c["success_rate"] for c in stage_info[k + 1]["checkpoints"]] for k, sk in enumerate(life)}
+        for mode in stage_evals[0]:
+            n = len(life)
+            mat = [[None] * n for _ in range(n)]
+            full = [[None] * (len(self.pretrain_skills) + n) for _ in range(n + 1)]
+            cols = self.pretrain_skills + life
+            for j, sk in enumerate(self.pretrain_skills):
+                full[0][j] = pre_success[sk]
+            for i in range(n):
+                mat[i][i] = fwt[life[i]]
+                full[i + 1][len(self.pretrain_skills) + i] = fwt[life[i]]
+                for sk, r in stage_evals[i][mode].items():
+                    full[i + 1][cols.index(sk)] = r["success_rate"]
+                    if sk in life:
+                        mat[i][life.index(sk)] = r["success_rate"]
+            sm = SuccessMatrix(life, mat, checkpoint_success=ckpts)
+            # Retention of the pre-training skills: mean over lifelong stages of (S - F).
+            drops = [full[i + 1][j] - full[0][j] for i in range(n) for j in range(len(self.pretrain_skills))]
+            out["lifelong"][mode] = {
+                **sm.summary(),
+                "success_matrix": sm.to_dict(),
+                "full_matrix": {"rows": ["pretrain"] + [f"after {sk}" for sk in life], "cols": cols,
+                                "values": full},
+                "bwt_pretrain": float(sum(drops) / len(drops)),
+                "per_stage": stage_evals and [ev[mode] for ev in stage_evals],
+            }
+        return out
+
+    def _write_outputs(self, results: dict) -> None:
+        from ppl_rl import plotting
+        from ppl_rl.results import results_to_markdown, write_results
+
+        path = self.path / "results.json"
+        write_results(path, results, overwrite=True)  # a resumed run recomputes the same results
+        (self.path / "results.md").write_text(results_to_markdown([results]))
+        for mode, lr in results["lifelong"].items():
+            fm = lr["full_matrix"]
+            plotting.plot_success_matrix(fm["values"], fm["rows"], fm["cols"],
+                                         self.path / f"success_matrix_{mode}.png",
+                                         title=f"{results['method']} ({mode})")
+        self.logger.log_scalar("eval/pretrain_mean", results["pretrain"]["mean"], step=0)
+        for mode, lr in results["lifelong"].items():
+            for key in ("fwt", "bwt"):
+                if key in lr and lr[key] is not None and not (isinstance(lr[key], float) and math.isnan(lr[key])):
+                    self.logger.log_scalar(f"eval/{mode}/{key}", float(lr[key]), step=0)
+
+
+def run_experiment(cfg: Config, resume: bool = True, overwrite: bool = False, progress: bool = True) -> dict:
+    """Builds and runs a :class:`LifelongExperiment`; returns its results dict."""
+    return LifelongExperiment(cfg, resume=resume, overwrite=overwrite, progress=progress).run_all()

@@ -1,0 +1,334 @@
+"""The methods of the comparison, one strategy each, on one shared backbone.
+
+A strategy owns the trainable modules of a method and decides, per stage, which parameters train,
+which data they see and how an old skill is evaluated. Everything else (data, budget, evaluation,
+checkpoints) is the stage loop's (:mod:`ppl_rl.lifelong.loop`), identical for every method.
+
+=============================  ===================  ===================  =================
+method                         pre-training         new skill            sees old data
+=============================  ===================  ===================  =================
+``multitask``                  backbone             (none)               n/a
+``moe``                        backbone + experts   (none)               n/a
+``sequential``                 backbone             fine-tune all        no
+``er``                         backbone             fine-tune all        bounded replay
+``lora``                       backbone             new adapter only     no
+``ppl``                        backbone + prompts   new components only  no
+``ppl_text``                   as ``ppl``, text-only prompt query
+``ppl_no_pretrain_prompts``    backbone only        new components only  no
+=============================  ===================  ===================  =================
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torch import nn
+
+from ppl_rl.config import METHODS, Config
+from ppl_rl.modules.actor import DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
+from ppl_rl.modules.lora import TaskLoRA
+from ppl_rl.modules.prompt_pool import PrimitivePromptPool
+from ppl_rl.modules.query import MotionAwareQuery
+from ppl_rl.objectives.diffusion import DiffusionLoss
+
+ParamGroups = list[dict[str, Any]]
+
+
+class Strategy:
+    """Base class: a diffusion-transformer backbone trained on every stage's data.
+
+    Args:
+        cfg: the experiment configuration.
+        state_dim: state width of the suite.
+        action_dim: action width of the suite.
+        text_dim: width of the frozen text embedding.
+        stats: normalisation statistics (``{STATE: ..., ACTION: ...}``) of the pre-training data.
+    """
+
+    name = "multitask"
+    #: Whether the method has a lifelong stage.
+    lifelong = False
+    #: Whether the method uses primitive prompts.
+    uses_prompts = False
+    ffn = "mlp"
+
+    def __init__(self, cfg: Config, state_dim: int, action_dim: int, text_dim: int, stats: dict) -> None:
+        self.cfg = cfg
+        p = cfg.policy
+        self.policy = DiffusionPolicy(
+            DiffusionPolicyConfig(
+                state_dim=state_dim,
+                action_dim=action_dim,
+                text_dim=text_dim,
+                n_obs_steps=p.n_obs_steps,
+                horizon=p.horizon,
+                n_action_steps=p.n_action_steps,
+                embed_dim=p.d_model,
+                n_layers=p.n_layers,
+                n_heads=p.n_heads,
+                dropout=p.dropout,
+                ffn=self.ffn,
+                n_experts=cfg.baseline.moe_experts,
+                moe_top_k=cfg.baseline.moe_top_k,
+                num_train_timesteps=p.num_train_timesteps,
+                num_inference_steps=p.num_inference_steps,
+            )
+        )
+        self.policy.set_normalization_stats(stats)
+        self.modules = nn.ModuleDict({"policy": self.policy})
+        self.loss_module = DiffusionLoss(self.policy, prompt_module=self.prompt_module())
+
+    # ------------------------------------------------------------------ structure
+    def prompt_module(self) -> TensorDictModuleBase | None:
+        """TensorDict module writing ``PROMPT`` from a batch, or ``None`` (no prompts)."""
+        return None
+
+    def setup_pretrain(self) -> ParamGroups:
+        """Prepare pre-training; returns the optimiser's parameter groups."""
+        self.modules.requires_grad_(True)
+        return [{"params": list(self.policy.parameters()), "lr": self.cfg.train.lr_backbone}]
+
+    def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+        """Prepare lifelong stage ``stage`` (1-based) learning ``skill``; returns parameter groups.
+
+        Called again, in order, when a run is resumed, so it must only change structure in a
+        deterministic way (initialisations are seeded).
+        """
+        raise NotImplementedError(f"method {self.name!r} has no lifelong stage")
+
+    def register_skill(self, skill: str, skill_id: int) -> None:
+        """Record that ``skill`` is learned (called when its stage, or pre-training, ends)."""
+
+    # ------------------------------------------------------------------ training
+    def train_data(self, stage: int, skill: str, current: Any, earlier: Sequence[Any]) -> Any:
+        """The sampler of a lifelong stage; only the current skill's data by default."""
+        return current
+
+    def loss(self, batch: TensorDictBase) -> TensorDictBase:
+        return self.loss_module(batch)
+
+    def trainable_parameters(self) -> int:
+        return sum(p.numel() for p in self.modules.parameters() if p.requires_grad)
+
+    # ------------------------------------------------------------------ evaluation
+    def eval_policy(self, text_module: nn.Module, skill: str, skill_id: int, mode: str = "open",
+                    seed: int | None = None) -> TensorDictSequential:
+        """A TensorDict policy for ``skill``: text embedding, then the (prompted) actor.
+
+        Args:
+            text_module: the frozen :class:`~ppl_rl.modules.text.TextEmbedding`.
+            skill: skill name (selects the LoRA adapter).
+            skill_id: the skill's index (selects the prompt scope in ``scoped`` mode).
+            mode: ``"open"`` or ``"scoped"`` (prompt methods).
+            seed: seed of the actor's sampling generator.
+        """
+        actor = DiffusionActor(self.policy, prompt_module=self._eval_prompt_module(mode), seed=seed)
+        return TensorDictSequential(text_module, actor)
+
+    def _eval_prompt_module(self, mode: str) -> TensorDictModuleBase | None:
+        return None
+
+    def structure(self) -> dict[str, Any]:
+        """Structural facts for results (components, adapters)."""
+        return {}
+
+
+class MoEStrategy(Strategy):
+    """Multi-task diffusion transformer whose feed-forwards are top-k routed experts."""
+
+    name = "moe"
+    ffn = "moe"
+
+
+class SequentialStrategy(Strategy):
+    """Fine-tunes the whole backbone on each new skill, with no access to earlier data."""
+
+    name = "sequential"
+    lifelong = True
+
+    def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+        return self.setup_pretrain()
+
+
+class ERStrategy(SequentialStrategy):
+    """Sequential fine-tuning mixed with bounded per-skill replay buffers of earlier skills."""
+
+    name = "er"
+
+    def train_data(self, stage: int, skill: str, current: Any, earlier: Sequence[Any]) -> Any:
+        from ppl_rl.data.dataset import MultiSkillDataset
+
+        if not earlier:
+            return current
+        frac = self.cfg.baseline.er_replay_fraction
+        weights = [1.0 - frac] + [frac / len(earlier)] * len(earlier)
+        return MultiSkillDataset.from_datasets([current, *earlier], weights=weights,
+                                               seed=self.cfg.seed * 1000 + stage)
+
+
+class LoRAStrategy(Strategy):
+    """TAIL-style task-specific LoRA adapters on the attention projections.
+
+    Pre-training trains the backbone (no adapter). Each lifelong skill gets its own adapter; only
+    that adapter trains. At test time the skill's adapter is selected (pre-training skills run
+    on the bare backbone), as TAIL does with known task identity.
+    """
+
+    name = "lora"
+    lifelong = True
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.lora = TaskLoRA(self.policy.model, rank=self.cfg.baseline.lora_rank)
+
+    def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+        self.lora.add_adapter(skill)  # freezes everything but the new adapter
+        params = list(self.lora.adapter_parameters(skill).values())
+        return [{"params": params, "lr": self.cfg.train.lr_prompt}]
+
+    def eval_policy(self, text_module, skill, skill_id, mode="open", seed=None):
+        if skill in self.lora.adapters:
+            self.lora.set_adapter(skill, trainable=False)
+        else:
+            self.lora.disable_adapters()
+        return super().eval_policy(text_module, skill, skill_id, mode, seed)
+
+    def structure(self) -> dict[str, Any]:
+        return {"adapters": list(self.lora.adapters)}
+
+
+class PPLStrategy(Strategy):
+    """Primitive Prompt Learning: a motion-aware query weighs an expandable prompt pool.
+
+    Pre-training trains backbone, query network and ``M_pre`` components jointly; each lifelong
+    skill appends ``M_new`` components (orthogonal to the others) and trains only those.
+    """
+
+    name = "ppl"
+    lifelong = True
+    uses_prompts = True
+    query_type = "text_flow"
+    pretrain_prompts = True
+
+    def __init__(self, cfg: Config, state_dim: int, action_dim: int, text_dim: int, stats: dict) -> None:
+        pc = cfg.prompt
+        self.query = MotionAwareQuery(text_dim, pc.query_dim, query=self._query_type(cfg))
+        n0 = pc.m_pre if self.pretrain_prompts else pc.m_new
+        self.pool = PrimitivePromptPool(
+            n0, n_layers=cfg.policy.n_layers, prompt_length=pc.prompt_length, embed_dim=cfg.policy.d_model,
+            query_dim=pc.query_dim, seed=cfg.seed,
+        )
+        #: The pool takes part once it holds trained components (always, with pre-trained prompts).
+        self.pool_active = self.pretrain_prompts
+        super().__init__(cfg, state_dim, action_dim, text_dim, stats)
+        self.modules.update({"query": self.query, "pool": self.pool})
+
+    def _query_type(self, cfg: Config) -> str:
+        return cfg.prompt.query if self.query_type == "text_flow" else self.query_type
+
+    def prompt_module(self) -> TensorDictModuleBase | None:
+        return _PoolPrompt(self)
+
+    def setup_pretrain(self) -> ParamGroups:
+        self.modules.requires_grad_(True)
+        groups = [{"params": list(self.policy.parameters()), "lr": self.cfg.train.lr_backbone}]
+        if self.pretrain_prompts:
+            groups[0]["params"] += list(self.query.parameters())
+            groups.append({"params": list(self.pool.parameters()), "lr": self.cfg.train.lr_prompt})
+        else:
+            self.query.requires_grad_(False)
+            self.pool.requires_grad_(False)
+        return groups
+
+    def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+        self.modules.requires_grad_(False)
+        if self.pool_active:
+            self.pool.expand(self.cfg.prompt.m_new)
+        else:
+            # Without pre-trained prompts the first lifelong stage trains the initial chunk
+            # (and the query network, which nothing has trained yet); later stages expand.
+            self.query.requires_grad_(True)
+            self.pool_active = True
+        self.pool.freeze_old()
+        params = [p for p in self.pool.parameters() if p.requires_grad]
+        groups = [{"params": params, "lr": self.cfg.train.lr_prompt}]
+        q = [p for p in self.query.parameters() if p.requires_grad]
+        if q:
+            groups.append({"params": q, "lr": self.cfg.train.lr_prompt})
+        return groups
+
+    def register_skill(self, skill: str, skill_id: int) -> None:
+        if self.pool_active:
+            self.pool.register_skill(int(skill_id))
+
+    def _eval_prompt_module(self, mode: str) -> TensorDictModuleBase | None:
+        return _PoolPrompt(self, mode=mode)
+
+    def structure(self) -> dict[str, Any]:
+        return {"components": self.pool.num_components, "chunks": self.pool.chunk_sizes,
+                "pool_active": self.pool_active}
+
+
+class PPLTextStrategy(PPLStrategy):
+    """PPL ablation: the prompt query sees the instruction only (no optical flow)."""
+
+    name = "ppl_text"
+    query_type = "text"
+
+
+class PPLNoPretrainStrategy(PPLStrategy):
+    """PPL ablation: the backbone is pre-trained without prompts; prompts start at lifelong."""
+
+    name = "ppl_no_pretrain_prompts"
+    pretrain_prompts = False
+
+
+class _PoolPrompt(TensorDictModuleBase):
+    """Query network then prompt pool, as one module writing ``PROMPT`` (or nothing when idle)."""
+
+    def __init__(self, strategy: PPLStrategy, mode: str = "open") -> None:
+        super().__init__()
+        self.strategy = strategy
+        self.mode = mode
+        self.in_keys = list(strategy.query.in_keys) + ([strategy.pool.scope_key] if mode == "scoped" else [])
+        self.out_keys = list(strategy.pool.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        s = self.strategy
+        if not s.pool_active:
+            return tensordict
+        previous = s.pool.mode
+        s.pool.mode = self.mode
+        try:
+            return s.pool(s.query(tensordict))
+        finally:
+            s.pool.mode = previous
+
+
+STRATEGIES: dict[str, type[Strategy]] = {
+    "multitask": Strategy,
+    "moe": MoEStrategy,
+    "sequential": SequentialStrategy,
+    "er": ERStrategy,
+    "lora": LoRAStrategy,
+    "ppl": PPLStrategy,
+    "ppl_text": PPLTextStrategy,
+    "ppl_no_pretrain_prompts": PPLNoPretrainStrategy,
+}
+assert set(STRATEGIES) == set(METHODS)
+
+
+def make_strategy(cfg: Config, state_dim: int, action_dim: int, text_dim: int, stats: dict) -> Strategy:
+    """Builds the strategy of ``cfg.method``."""
+    if cfg.method not in STRATEGIES:
+        raise ValueError(f"unknown method {cfg.method!r}; valid: {', '.join(STRATEGIES)}")
+    strategy = STRATEGIES[cfg.method](cfg, state_dim, action_dim, text_dim, stats)
+    return strategy.to_device(cfg.device) if hasattr(strategy, "to_device") else strategy
+
+
+def move_to(strategy: Strategy, device: str | torch.device) -> Strategy:
+    strategy.modules.to(device)
+    return strategy

@@ -1,0 +1,486 @@
+"""Diffusion policy over action chunks, its TensorDict actor with an action queue, and EMA weights.
+
+- :class:`DiffusionPolicyConfig`: validated settings (LeRobot-style configuration dataclass).
+- :class:`DiffusionPolicy`: observation encoders + :class:`~ppl_rl.modules.transformer.PromptDiT` +
+  :class:`~ppl_rl.modules.normalize.Normalizer` + diffusers schedulers (``DDPMScheduler`` for
+  training, ``DDIMScheduler`` for inference). A pure ``nn.Module``: ``compute_loss`` and
+  ``predict_chunk``.
+- :class:`DiffusionActor`: a TensorDict module for rollouts. It plans a chunk of ``horizon``
+  actions starting at the current observation step, executes its first ``n_action_steps``, then
+  plans again; elements whose ``"is_init"`` flag (TorchRL ``InitTracker``) is set re-plan at once.
+  An optional ``prompt_module`` (the query network + prompt pool) is called only when planning, so
+  the prompt is computed once per chunk.
+- :class:`EMA`: exponential moving average of the weights, on ``torch.optim.swa_utils``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Mapping
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
+from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
+from ppl_rl.modules.normalize import Normalizer
+from ppl_rl.modules.transformer import PromptDiT
+
+__all__ = ["EMA", "DiffusionActor", "DiffusionPolicy", "DiffusionPolicyConfig"]
+
+IS_INIT = "is_init"  # written by torchrl.envs.InitTracker
+
+
+@dataclass
+class DiffusionPolicyConfig:
+    """Settings of :class:`DiffusionPolicy` (CPU profile defaults of DESIGN.md).
+
+    Args:
+        state_dim: state width ``S``.
+        action_dim: action width ``A``.
+        text_dim: text-embedding width ``Dt``; 0 drops the text token.
+        n_obs_steps: observation steps in the condition. Defaults to 2.
+        horizon: actions per predicted chunk. Defaults to 16.
+        n_action_steps: actions executed per chunk before re-planning. Defaults to 8.
+        embed_dim: transformer width ``D``. Defaults to 128.
+        n_layers: transformer layers. Defaults to 4.
+        n_heads: attention heads. Defaults to 4.
+        dropout: attention/residual dropout. Defaults to 0.1.
+        causal: causal self-attention over action tokens. Defaults to ``True``.
+        ffn: ``"mlp"`` or ``"moe"`` (MoE baseline). Defaults to ``"mlp"``.
+        n_experts: MoE experts. Defaults to 8.
+        moe_top_k: experts per token. Defaults to 2.
+        image_shape: ``(C, H, W)`` to add image tokens from :data:`~ppl_rl.keys.IMAGE`
+            (``[B, n_obs_steps, C, H, W]``), or ``None`` (state only). Defaults to ``None``.
+        n_keypoints: spatial-softmax keypoints of the image encoder. Defaults to 32.
+        state_norm: ``"min_max"`` or ``"mean_std"`` for the state (actions are always
+            min-max to ``[-1, 1]``). Defaults to ``"min_max"``.
+        num_train_timesteps: DDPM steps. Defaults to 100.
+        num_inference_steps: DDIM steps. Defaults to 10.
+        beta_schedule: diffusers beta schedule. Defaults to ``"squaredcos_cap_v2"``.
+        prediction_type: ``"epsilon"`` or ``"sample"``. Defaults to ``"epsilon"``.
+        clip_sample: clip predicted clean samples to ``[-1, 1]``. Defaults to ``True``.
+
+    Example:
+        >>> cfg = DiffusionPolicyConfig(state_dim=10, action_dim=4, text_dim=384)
+        >>> cfg.n_cond_tokens
+        3
+    """
+
+    state_dim: int
+    action_dim: int
+    text_dim: int = 0
+    n_obs_steps: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+    embed_dim: int = 128
+    n_layers: int = 4
+    n_heads: int = 4
+    dropout: float = 0.1
+    causal: bool = True
+    ffn: str = "mlp"
+    n_experts: int = 8
+    moe_top_k: int = 2
+    image_shape: tuple[int, int, int] | None = None
+    n_keypoints: int = 32
+    state_norm: str = "min_max"
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "epsilon"
+    clip_sample: bool = True
+
+    def __post_init__(self) -> None:
+        if self.state_dim < 1 or self.action_dim < 1:
+            raise ValueError(f"state_dim and action_dim must be >= 1, got {self.state_dim}, {self.action_dim}")
+        if self.text_dim < 0:
+            raise ValueError(f"text_dim must be >= 0, got {self.text_dim}")
+        if not 1 <= self.n_action_steps <= self.horizon:
+            raise ValueError(f"need 1 <= n_action_steps <= horizon, got {self.n_action_steps}, {self.horizon}")
+        if self.n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        if self.embed_dim % self.n_heads != 0:
+            raise ValueError(f"embed_dim ({self.embed_dim}) must be divisible by n_heads ({self.n_heads})")
+        if self.ffn not in ("mlp", "moe"):
+            raise ValueError(f"ffn must be 'mlp' or 'moe', got {self.ffn!r}")
+        if self.state_norm not in ("min_max", "mean_std"):
+            raise ValueError(f"state_norm must be 'min_max' or 'mean_std', got {self.state_norm!r}")
+        if self.prediction_type not in ("epsilon", "sample"):
+            raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {self.prediction_type!r}")
+        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            raise ValueError("need 1 <= num_inference_steps <= num_train_timesteps")
+        if self.image_shape is not None:
+            self.image_shape = tuple(int(s) for s in self.image_shape)
+            if len(self.image_shape) != 3:
+                raise ValueError(f"image_shape must be (C, H, W), got {self.image_shape}")
+
+    @property
+    def n_cond_tokens(self) -> int:
+        """Observation/text condition tokens (without the diffusion-step token)."""
+        n = self.n_obs_steps * (2 if self.image_shape is not None else 1)
+        return n + (1 if self.text_dim > 0 else 0)
+
+    def to_dict(self) -> dict:
+        """Plain-dict form for checkpoints and results files."""
+        return asdict(self)
+
+
+def _get(obs: Mapping | TensorDictBase, key, expected: str) -> Tensor:
+    try:
+        return obs[key]
+    except KeyError:
+        raise KeyError(f"missing key {key!r} (expected {expected}) in the observation") from None
+
+
+class DiffusionPolicy(nn.Module):
+    """Diffusion policy over action chunks with optional prefix prompts.
+
+    Args:
+        config: a :class:`DiffusionPolicyConfig`; or ``None`` and the config fields as keywords.
+        **overrides: config fields (override those of ``config``).
+
+    Example:
+        >>> policy = DiffusionPolicy(state_dim=10, action_dim=4, text_dim=32, embed_dim=32, n_layers=2)
+        >>> policy.set_normalization_stats({
+        ...     STATE: dict(min=-torch.ones(10), max=torch.ones(10)),
+        ...     ACTION: dict(min=-torch.ones(4), max=torch.ones(4))})
+        >>> obs = {STATE_HISTORY: torch.randn(3, 2, 10), TEXT_EMBEDDING: torch.randn(3, 32)}
+        >>> policy.predict_chunk(obs).shape
+        torch.Size([3, 16, 4])
+    """
+
+    def __init__(self, config: DiffusionPolicyConfig | None = None, **overrides) -> None:
+        super().__init__()
+        # diffusers is imported here, not at module import, because it takes seconds to import.
+        from diffusers import DDIMScheduler, DDPMScheduler
+
+        if config is None:
+            config = DiffusionPolicyConfig(**overrides)
+        elif overrides:
+            config = DiffusionPolicyConfig(**{**config.to_dict(), **overrides})
+        self.config = config
+        c = config
+        self.normalizer = Normalizer(
+            {"state": c.state_norm, "action": "min_max"}, {"state": [c.state_dim], "action": [c.action_dim]}
+        )
+        self.state_encoder = StateEncoder(c.state_dim, c.embed_dim)
+        self.image_encoder = (
+            ImageEncoder(c.embed_dim, in_channels=c.image_shape[0], n_keypoints=c.n_keypoints)
+            if c.image_shape is not None
+            else None
+        )
+        self.text_proj = TextProjection(c.text_dim, c.embed_dim) if c.text_dim > 0 else None
+        self.model = PromptDiT(
+            action_dim=c.action_dim,
+            horizon=c.horizon,
+            n_cond_tokens=c.n_cond_tokens,
+            embed_dim=c.embed_dim,
+            n_layers=c.n_layers,
+            n_heads=c.n_heads,
+            dropout=c.dropout,
+            causal=c.causal,
+            ffn=c.ffn,
+            n_experts=c.n_experts,
+            moe_top_k=c.moe_top_k,
+        )
+        self.noise_scheduler = DDPMScheduler(
+            num_train_timesteps=c.num_train_timesteps,
+            beta_schedule=c.beta_schedule,
+            prediction_type=c.prediction_type,
+            clip_sample=c.clip_sample,
+        )
+        self.inference_scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
+        self.inference_scheduler.set_timesteps(c.num_inference_steps)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def device(self) -> torch.device:
+        return self.model.pos_emb.device
+
+    @property
+    def obs_keys(self) -> list:
+        """TensorDict keys the policy reads from an observation."""
+        keys = [STATE_HISTORY]
+        if self.text_proj is not None:
+            keys.append(TEXT_EMBEDDING)
+        if self.image_encoder is not None:
+            keys.append(IMAGE)
+        return keys
+
+    def prompt_shape(self, prompt_length: int) -> tuple[int, int, int]:
+        """Per-sample prompt shape ``(n_layers, Lp, D)`` the policy accepts."""
+        return (self.config.n_layers, prompt_length, self.config.embed_dim)
+
+    def set_normalization_stats(self, stats: Mapping) -> None:
+        """Set state/action statistics from ``DemoDataset.stats()``.
+
+        Args:
+            stats: ``{STATE: dict(min, max, mean, std), ACTION: dict(...)}`` (keys may also be the
+                names ``"state"`` / ``"action"``).
+        """
+        named = {}
+        for name, key in (("state", STATE), ("action", ACTION)):
+            if key in stats:
+                named[name] = stats[key]
+            elif name in stats:
+                named[name] = stats[name]
+            else:
+                raise KeyError(f"normalisation stats need {key!r} (or {name!r}); got {list(stats)}")
+        self.normalizer.set_stats(named)
+
+    def encode_obs(self, obs: Mapping | TensorDictBase) -> Tensor:
+        """Condition tokens ``[B, Tc, D]`` from an observation batch."""
+        c = self.config
+        state = _get(obs, STATE_HISTORY, f"[B, {c.n_obs_steps}, {c.state_dim}]")
+        if state.dim() != 3 or state.shape[1:] != (c.n_obs_steps, c.state_dim):
+            raise ValueError(
+                f"{STATE_HISTORY!r} must be [B, {c.n_obs_steps}, {c.state_dim}], got {tuple(state.shape)}"
+            )
+        tokens = [self.state_encoder(self.normalizer.normalize("state", state.to(self.device).float()))]
+        if self.image_encoder is not None:
+            img = _get(obs, IMAGE, f"[B, {c.n_obs_steps}, *{c.image_shape}]")
+            if img.shape[1:] != (c.n_obs_steps, *c.image_shape):
+                raise ValueError(
+                    f"{IMAGE!r} must be [B, {c.n_obs_steps}, *{c.image_shape}], got {tuple(img.shape)}"
+                )
+            tokens.append(self.image_encoder(img.to(self.device)))
+        if self.text_proj is not None:
+            text = _get(obs, TEXT_EMBEDDING, f"[B, {c.text_dim}]")
+            tokens.append(self.text_proj(text.to(self.device).float()))
+        return torch.cat(tokens, dim=1)
+
+    # ------------------------------------------------------------------ training
+    def compute_loss(self, batch: Mapping | TensorDictBase, prompt: Tensor | None = None) -> dict[str, Tensor]:
+        """Denoising loss on a batch of demonstration windows.
+
+        Args:
+            batch: holds ``ACTION [B, horizon, A]`` and the observation keys (:attr:`obs_keys`).
+            prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
+
+        Returns:
+            ``{"loss": scalar mse, "mse_per_sample": [B] (detached), "timesteps": [B],
+            "moe_balance": scalar or absent}``.
+        """
+        c = self.config
+        action = _get(batch, ACTION, f"[B, {c.horizon}, {c.action_dim}]")
+        if action.dim() != 3 or action.shape[1:] != (c.horizon, c.action_dim):
+            raise ValueError(f"{ACTION!r} must be [B, {c.horizon}, {c.action_dim}], got {tuple(action.shape)}")
+        x0 = self.normalizer.normalize("action", action.to(self.device).float())
+        cond = self.encode_obs(batch)
+        b = x0.shape[0]
+        noise = torch.randn_like(x0)
+        t = torch.randint(0, c.num_train_timesteps, (b,), device=x0.device)
+        noisy = self.noise_scheduler.add_noise(x0, noise, t)
+        pred = self.model(noisy, t, cond, prompt)
+        target = noise if c.prediction_type == "epsilon" else x0
+        mse = F.mse_loss(pred, target, reduction="none").mean(dim=(1, 2))
+        out = {"loss": mse.mean(), "mse_per_sample": mse.detach(), "timesteps": t}
+        balance = self.model.moe_balance_loss()
+        if balance is not None:
+            out["moe_balance"] = balance
+        return out
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_chunk(
+        self,
+        obs: Mapping | TensorDictBase,
+        prompt: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Sample an action chunk with DDIM, reusing the condition cache across steps.
+
+        Args:
+            obs: observation batch with the keys of :attr:`obs_keys`.
+            prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
+            generator: seeded ``torch.Generator`` for the initial noise (deterministic sampling).
+
+        Returns:
+            Unnormalised actions ``[B, horizon, A]``; the chunk starts at the last observation step.
+        """
+        c = self.config
+        cond = self.encode_obs(obs)
+        cache = self.model.encode_condition(cond, prompt)
+        sample = torch.randn(
+            (cond.shape[0], c.horizon, c.action_dim), generator=generator, device=self.device, dtype=cond.dtype
+        )
+        scheduler = self.inference_scheduler
+        for t in scheduler.timesteps:
+            model_out = self.model.denoise(sample, t, cache)
+            sample = scheduler.step(model_out, t, sample, generator=generator, return_dict=False)[0]
+        return self.normalizer.unnormalize("action", sample)
+
+
+class DiffusionActor(TensorDictModuleBase):
+    """TensorDict actor with an action queue over :class:`DiffusionPolicy` chunks.
+
+    Reads :data:`~ppl_rl.keys.STATE_HISTORY`, :data:`~ppl_rl.keys.TEXT_EMBEDDING` (when the
+    policy uses text), :data:`~ppl_rl.keys.IMAGE` (when it uses images) and, without a
+    ``prompt_module``, an optional :data:`~ppl_rl.keys.PROMPT`; writes
+    :data:`~ppl_rl.keys.ACTION_CHUNK` ``[*B, horizon, A]`` (the chunk being executed) and
+    :data:`~ppl_rl.keys.ACTION` ``[*B, A]``. Works on unbatched env steps and on batched ones.
+
+    Args:
+        policy: the :class:`DiffusionPolicy`.
+        prompt_module: optional TensorDict module writing ``PROMPT`` (query network + pool); it is
+            run only on the elements that re-plan, once per chunk.
+        n_action_steps: executed actions per chunk; defaults to ``policy.config.n_action_steps``.
+        use_prompt: read ``PROMPT`` from the input when no ``prompt_module`` is given.
+            Defaults to ``True``.
+        seed: seed of a private ``torch.Generator`` for deterministic sampling (``None``: the
+            global RNG). :meth:`reset` with a seed restarts it.
+
+    Example:
+        >>> policy = DiffusionPolicy(state_dim=10, action_dim=4, embed_dim=32, n_layers=1)
+        >>> policy.normalizer.set_stats({"state": dict(min=-torch.ones(10), max=torch.ones(10)),
+        ...                              "action": dict(min=-torch.ones(4), max=torch.ones(4))})
+        >>> actor = DiffusionActor(policy, seed=0)
+        >>> td = TensorDict({STATE_HISTORY: torch.zeros(2, 2, 10)}, batch_size=[2])
+        >>> actor(td)[ACTION].shape
+        torch.Size([2, 4])
+    """
+
+    def __init__(
+        self,
+        policy: DiffusionPolicy,
+        prompt_module: nn.Module | None = None,
+        n_action_steps: int | None = None,
+        use_prompt: bool = True,
+        seed: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.policy = policy
+        self.prompt_module = prompt_module
+        self.n_action_steps = n_action_steps or policy.config.n_action_steps
+        if not 1 <= self.n_action_steps <= policy.config.horizon:
+            raise ValueError(f"need 1 <= n_action_steps <= horizon, got {self.n_action_steps}")
+        self.use_prompt = use_prompt
+        in_keys = list(policy.obs_keys)
+        if prompt_module is not None:
+            in_keys += [k for k in getattr(prompt_module, "in_keys", []) if k not in in_keys]
+        elif use_prompt:
+            in_keys.append(PROMPT)  # optional: used when present
+        self.in_keys = in_keys
+        self.out_keys = [ACTION_CHUNK, ACTION]
+        self.generator: torch.Generator | None = None
+        self._seed = seed
+        self._chunk: Tensor | None = None
+        self._step: Tensor | None = None
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Empty the action queue (and restart the sampling generator when seeded)."""
+        self._chunk, self._step = None, None
+        seed = self._seed if seed is None else seed
+        if seed is not None:
+            self._seed = seed
+            self.generator = torch.Generator(device=self.policy.device).manual_seed(seed)
+
+    def _plan(self, td: TensorDictBase) -> Tensor:
+        prompt = None
+        if self.prompt_module is not None:
+            td = self.prompt_module(td)
+            prompt = td.get(PROMPT)
+        elif self.use_prompt:
+            prompt = td.get(PROMPT, None)
+        return self.policy.predict_chunk(td, prompt=prompt, generator=self.generator)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch_shape = tensordict.batch_size
+        flat = tensordict.reshape(-1) if len(batch_shape) else tensordict.unsqueeze(0)
+        n = flat.batch_size[0]
+        if self._chunk is None or self._chunk.shape[0] != n:
+            c = self.policy.config
+            self._chunk = torch.zeros(n, c.horizon, c.action_dim, device=self.policy.device)
+            self._step = torch.full((n,), self.n_action_steps, dtype=torch.long, device=self.policy.device)
+        need = self._step >= self.n_action_steps
+        is_init = flat.get(IS_INIT, None)
+        if is_init is not None:
+            need = need | is_init.reshape(n, -1).any(-1).to(need.device)
+        if need.any():
+            sub = flat.select(*self.in_keys, strict=False)
+            idx = need.nonzero().squeeze(-1)
+            if idx.numel() < n:
+                sub = sub[idx]
+            self._chunk[idx] = self._plan(sub.clone(False)).to(self._chunk.dtype)
+            self._step[idx] = 0
+        action = self._chunk[torch.arange(n, device=self._chunk.device), self._step]
+        self._step += 1
+        c = self.policy.config
+        tensordict.set(ACTION_CHUNK, self._chunk.clone().reshape(*batch_shape, c.horizon, c.action_dim))
+        tensordict.set(ACTION, action.reshape(*batch_shape, c.action_dim))
+        return tensordict
+
+
+class EMA:
+    """Exponential moving average of a model's parameters (``torch.optim.swa_utils``).
+
+    Parameters are averaged; buffers (normalisation statistics) are copied as they are, since
+    they are set, not learned. Rebuild the EMA when the parameter set changes (a new LoRA adapter,
+    an expanded prompt pool).
+
+    Args:
+        model: the trained module.
+        decay: EMA decay. Defaults to 0.999.
+
+    Example:
+        >>> net = nn.Linear(2, 2)
+        >>> ema = EMA(net, decay=0.9)
+        >>> ema.update()
+        >>> with ema.average_parameters():
+        ...     y = net(torch.zeros(1, 2))  # evaluated with the averaged weights
+    """
+
+    def __init__(self, model: nn.Module, decay: float = 0.999) -> None:
+        self.model = model
+        self.decay = decay
+        self.averaged = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=False)
+        self.averaged.requires_grad_(False)
+
+    def _pairs(self, model: nn.Module) -> Iterator[tuple[Tensor, Tensor]]:
+        ema_params, params = list(self.averaged.module.parameters()), list(model.parameters())
+        if len(ema_params) != len(params):
+            raise RuntimeError(
+                f"EMA holds {len(ema_params)} parameters but the model has {len(params)}: "
+                "the model changed (adapter added, pool expanded); build a new EMA"
+            )
+        return zip(ema_params, params)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module | None = None) -> None:
+        """One EMA step towards ``model`` (default: the model given at construction)."""
+        model = self.model if model is None else model
+        self._pairs(model)
+        self.averaged.update_parameters(model)
+
+    @torch.no_grad()
+    def copy_to(self, model: nn.Module | None = None) -> None:
+        """Overwrite ``model``'s parameters with the averaged ones."""
+        model = self.model if model is None else model
+        for ema_p, p in self._pairs(model):
+            p.copy_(ema_p)
+
+    @contextlib.contextmanager
+    def average_parameters(self, model: nn.Module | None = None) -> Iterator[nn.Module]:
+        """Context manager: evaluate ``model`` with averaged weights, then restore its own."""
+        model = self.model if model is None else model
+        backup = [p.detach().clone() for p in model.parameters()]
+        self.copy_to(model)
+        try:
+            yield model
+        finally:
+            with torch.no_grad():
+                for p, b in zip(model.parameters(), backup):
+                    p.copy_(b)
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "averaged": self.averaged.state_dict()}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        self.averaged.load_state_dict(state["averaged"])

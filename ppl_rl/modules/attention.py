@@ -1,0 +1,232 @@
+"""Attention blocks of the diffusion transformer: prefix-prompt self-attention and cross-attention.
+
+Prefix prompts follow the formula of DualPrompt / CODA-Prompt as written in the PPL paper,
+``MSA(h_Q, [p_K; h_K], [p_V; h_V])`` with ``MSA(h_Q, h_K, h_V) = Concat(head_i) W^O`` and
+``head_i = Attention(h_Q W_i^Q, h_K W_i^K, h_V W_i^V)``: the prompt halves are prepended to the
+*inputs* of the key and value projections, so they go through ``W^K`` and ``W^V`` like the action
+tokens do (and through a LoRA adapter on those projections, when one is active). Queries are not
+extended, so the output length equals the input length.
+
+Because the prompt depends on the observation only, its projected keys/values can be computed
+once per action chunk (:meth:`PrefixSelfAttention.project_prompt`) and reused at every denoising
+step; the same holds for the condition tokens of :class:`CrossAttention`
+(:meth:`CrossAttention.project_memory`).
+
+All projections are ``nn.Linear`` modules named ``q_proj``, ``k_proj``, ``v_proj`` and ``out_proj``
+so that ``peft`` LoRA adapters can target them by name.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["CrossAttention", "PrefixSelfAttention", "prefix_causal_mask"]
+
+
+def prefix_causal_mask(
+    n_tokens: int, n_prefix: int = 0, causal: bool = True, device: torch.device | str | None = None
+) -> Tensor:
+    """Boolean attention mask ``[n_tokens, n_prefix + n_tokens]`` (``True`` = may attend).
+
+    Every token sees all ``n_prefix`` prefix columns; over the token columns the mask is
+    lower-triangular (token ``i`` sees tokens ``0..i``) when ``causal`` and full otherwise.
+
+    Args:
+        n_tokens: number of query (action) tokens ``T``.
+        n_prefix: number of prefix key/value tokens (``Lp / 2``). Defaults to 0.
+        causal: causal over the action tokens. Defaults to ``True``.
+        device: device of the mask.
+
+    Returns:
+        A bool tensor of shape ``[n_tokens, n_prefix + n_tokens]``.
+
+    Example:
+        >>> prefix_causal_mask(3, 2).int()
+        tensor([[1, 1, 1, 0, 0],
+                [1, 1, 1, 1, 0],
+                [1, 1, 1, 1, 1]], dtype=torch.int32)
+    """
+    if n_tokens < 1 or n_prefix < 0:
+        raise ValueError(f"need n_tokens >= 1 and n_prefix >= 0, got {n_tokens=} {n_prefix=}")
+    mask = torch.ones(n_tokens, n_prefix + n_tokens, dtype=torch.bool, device=device)
+    if causal:
+        # Column j is visible from row i iff j <= i + n_prefix: all prefix columns, then causal.
+        mask = mask.tril(diagonal=n_prefix)
+    return mask
+
+
+def _split_heads(x: Tensor, n_heads: int) -> Tensor:
+    """``[B, L, D] -> [B, H, L, D / H]``."""
+    b, n, d = x.shape
+    return x.view(b, n, n_heads, d // n_heads).transpose(1, 2)
+
+
+def _merge_heads(x: Tensor) -> Tensor:
+    """``[B, H, L, Dh] -> [B, L, H * Dh]``."""
+    b, h, n, dh = x.shape
+    return x.transpose(1, 2).reshape(b, n, h * dh)
+
+
+class PrefixSelfAttention(nn.Module):
+    """Multi-head self-attention over action tokens with an optional prefix prompt.
+
+    The prompt of one layer is ``[B, Lp, D]``: rows ``0 .. Lp/2-1`` prefix the key inputs,
+    rows ``Lp/2 .. Lp-1`` the value inputs (see the module docstring). ``prompt=None`` or
+    ``Lp = 0`` gives plain (causal) self-attention.
+
+    Args:
+        embed_dim: model width ``D``.
+        n_heads: number of heads (must divide ``embed_dim``).
+        dropout: attention-probability dropout in training. Defaults to 0.
+        bias: bias of the projections. Defaults to ``True``.
+        causal: causal mask over the action tokens. Defaults to ``True``.
+
+    Example:
+        >>> attn = PrefixSelfAttention(32, 4)
+        >>> x, prompt = torch.randn(2, 16, 32), torch.randn(2, 8, 32)
+        >>> attn(x, prompt).shape
+        torch.Size([2, 16, 32])
+    """
+
+    def __init__(
+        self, embed_dim: int, n_heads: int, dropout: float = 0.0, bias: bool = True, causal: bool = True
+    ) -> None:
+        super().__init__()
+        if embed_dim % n_heads != 0:
+            raise ValueError(f"embed_dim ({embed_dim}) must be divisible by n_heads ({n_heads})")
+        self.embed_dim = embed_dim
+        self.n_heads = n_heads
+        self.dropout = dropout
+        self.causal = causal
+        self.q_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
+        self.k_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
+        self.v_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
+        self.out_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
+
+    def project_prompt(self, prompt: Tensor | None) -> tuple[Tensor, Tensor] | None:
+        """Project a layer prompt ``[B, Lp, D]`` into per-head prefix keys and values.
+
+        Args:
+            prompt: the layer's prompt, or ``None`` / ``Lp = 0`` for no prompt.
+
+        Returns:
+            ``(p_k, p_v)``, each ``[B, H, Lp/2, D/H]``, or ``None`` when there is no prompt.
+        """
+        if prompt is None or prompt.shape[-2] == 0:
+            return None
+        if prompt.dim() != 3 or prompt.shape[-1] != self.embed_dim:
+            raise ValueError(
+                f"layer prompt must be [B, Lp, {self.embed_dim}], got {tuple(prompt.shape)}"
+            )
+        lp = prompt.shape[1]
+        if lp % 2 != 0:
+            raise ValueError(f"prompt length Lp must be even (Lp/2 keys + Lp/2 values), got Lp={lp}")
+        half = lp // 2
+        p_k = _split_heads(self.k_proj(prompt[:, :half]), self.n_heads)
+        p_v = _split_heads(self.v_proj(prompt[:, half:]), self.n_heads)
+        return p_k, p_v
+
+    def forward(
+        self,
+        x: Tensor,
+        prompt: Tensor | None = None,
+        prompt_kv: tuple[Tensor, Tensor] | None = None,
+    ) -> Tensor:
+        """Attend action tokens to ``[prefix; tokens]``.
+
+        Args:
+            x: action tokens ``[B, T, D]``.
+            prompt: the layer's raw prompt ``[B, Lp, D]`` (projected here), or ``None``.
+            prompt_kv: already projected prefix ``(p_k, p_v)`` from :meth:`project_prompt`
+                (the per-chunk cache); takes precedence over ``prompt``.
+
+        Returns:
+            ``[B, T, D]``.
+        """
+        if x.dim() != 3 or x.shape[-1] != self.embed_dim:
+            raise ValueError(f"x must be [B, T, {self.embed_dim}], got {tuple(x.shape)}")
+        b, t, _ = x.shape
+        if prompt_kv is None:
+            prompt_kv = self.project_prompt(prompt)
+        q = _split_heads(self.q_proj(x), self.n_heads)
+        k = _split_heads(self.k_proj(x), self.n_heads)
+        v = _split_heads(self.v_proj(x), self.n_heads)
+        n_prefix = 0
+        if prompt_kv is not None:
+            p_k, p_v = prompt_kv
+            if p_k.shape[0] != b:
+                if p_k.shape[0] != 1:
+                    raise ValueError(f"prompt batch {p_k.shape[0]} does not match token batch {b}")
+                p_k, p_v = p_k.expand(b, -1, -1, -1), p_v.expand(b, -1, -1, -1)
+            n_prefix = p_k.shape[2]
+            k = torch.cat([p_k, k], dim=2)
+            v = torch.cat([p_v, v], dim=2)
+        dropout_p = self.dropout if self.training else 0.0
+        if n_prefix == 0 and self.causal:
+            out = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p, is_causal=True)
+        elif n_prefix == 0:
+            out = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p)
+        else:
+            # `is_causal` would align the triangle to the top-left corner and hide the prefix
+            # from early tokens, so the prefix-aware mask is built explicitly.
+            mask = prefix_causal_mask(t, n_prefix, self.causal, device=x.device)
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p)
+        return self.out_proj(_merge_heads(out))
+
+
+class CrossAttention(nn.Module):
+    """Multi-head cross-attention from action tokens to condition tokens.
+
+    Args:
+        embed_dim: model width ``D``.
+        n_heads: number of heads (must divide ``embed_dim``).
+        dropout: attention-probability dropout in training. Defaults to 0.
+        bias: bias of the projections. Defaults to ``True``.
+
+    Example:
+        >>> attn = CrossAttention(32, 4)
+        >>> attn(torch.randn(2, 16, 32), torch.randn(2, 4, 32)).shape
+        torch.Size([2, 16, 32])
+    """
+
+    def __init__(self, embed_dim: int, n_heads: int, dropout: float = 0.0, bias: bool = True) -> None:
+        super().__init__()
+        if embed_dim % n_heads != 0:
+            raise ValueError(f"embed_dim ({embed_dim}) must be divisible by n_heads ({n_heads})")
+        self.embed_dim = embed_dim
+        self.n_heads = n_heads
+        self.dropout = dropout
+        self.q_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
+        self.k_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
+        self.v_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
+        self.out_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
+
+    def project_memory(self, memory: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-head keys and values ``([B, H, Tc, Dh], [B, H, Tc, Dh])`` of condition tokens."""
+        if memory.dim() != 3 or memory.shape[-1] != self.embed_dim:
+            raise ValueError(f"memory must be [B, Tc, {self.embed_dim}], got {tuple(memory.shape)}")
+        return _split_heads(self.k_proj(memory), self.n_heads), _split_heads(self.v_proj(memory), self.n_heads)
+
+    def forward(
+        self, x: Tensor, memory: Tensor | None = None, memory_kv: tuple[Tensor, Tensor] | None = None
+    ) -> Tensor:
+        """Attend ``x [B, T, D]`` to condition tokens.
+
+        Args:
+            x: action tokens ``[B, T, D]``.
+            memory: condition tokens ``[B, Tc, D]`` (projected here).
+            memory_kv: already projected ``(k, v)`` from :meth:`project_memory`; takes precedence.
+
+        Returns:
+            ``[B, T, D]``.
+        """
+        if memory_kv is None:
+            if memory is None:
+                raise ValueError("CrossAttention needs `memory` or `memory_kv`")
+            memory_kv = self.project_memory(memory)
+        k, v = memory_kv
+        q = _split_heads(self.q_proj(x), self.n_heads)
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.out_proj(_merge_heads(out))

@@ -1,0 +1,142 @@
+"""Observation encoders producing condition tokens of width ``D`` for :class:`PromptDiT`.
+
+- :class:`StateEncoder`: one token per observation step from the low-dimensional state.
+- :class:`ImageEncoder`: one token per observation step from a camera image (small conv stack with
+  GroupNorm, spatial-softmax keypoints as in Diffusion Policy / robomimic, then a linear layer).
+- :class:`TextProjection`: one token from a frozen text embedding.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["ImageEncoder", "SpatialSoftmax", "StateEncoder", "TextProjection"]
+
+
+class StateEncoder(nn.Module):
+    """Per-step MLP ``[B, n_obs, S] -> [B, n_obs, D]``.
+
+    Args:
+        state_dim: state width ``S``.
+        embed_dim: token width ``D``.
+        hidden_dim: hidden width. Defaults to ``2 * embed_dim``.
+
+    Example:
+        >>> StateEncoder(10, 32)(torch.randn(4, 2, 10)).shape
+        torch.Size([4, 2, 32])
+    """
+
+    def __init__(self, state_dim: int, embed_dim: int, hidden_dim: int | None = None) -> None:
+        super().__init__()
+        hidden_dim = hidden_dim or 2 * embed_dim
+        self.state_dim = state_dim
+        self.net = nn.Sequential(nn.Linear(state_dim, hidden_dim), nn.Mish(), nn.Linear(hidden_dim, embed_dim))
+
+    def forward(self, state_history: Tensor) -> Tensor:
+        if state_history.dim() != 3 or state_history.shape[-1] != self.state_dim:
+            raise ValueError(
+                f"state history must be [B, n_obs_steps, {self.state_dim}], got {tuple(state_history.shape)}"
+            )
+        return self.net(state_history)
+
+
+class SpatialSoftmax(nn.Module):
+    """Spatial soft-argmax: ``[N, C, H, W] -> [N, C, 2]`` expected (x, y) in ``[-1, 1]``.
+
+    Written by hand because neither torch nor torchrl ship it (robomimic and LeRobot each keep
+    their own copy).
+
+    Example:
+        >>> SpatialSoftmax()(torch.randn(2, 8, 5, 5)).shape
+        torch.Size([2, 8, 2])
+    """
+
+    def forward(self, features: Tensor) -> Tensor:
+        n, c, h, w = features.shape
+        ys = torch.linspace(-1.0, 1.0, h, device=features.device, dtype=features.dtype)
+        xs = torch.linspace(-1.0, 1.0, w, device=features.device, dtype=features.dtype)
+        attn = features.flatten(2).softmax(dim=-1).view(n, c, h, w)
+        x = (attn.sum(dim=2) * xs).sum(dim=-1)
+        y = (attn.sum(dim=3) * ys).sum(dim=-1)
+        return torch.stack([x, y], dim=-1)
+
+
+class ImageEncoder(nn.Module):
+    """Small conv encoder ``[B, n_obs, C, H, W] -> [B, n_obs, D]``.
+
+    Inputs may be uint8 in ``[0, 255]`` (scaled to ``[0, 1]``) or float already in ``[0, 1]``.
+
+    Args:
+        embed_dim: token width ``D``.
+        in_channels: image channels. Defaults to 3.
+        channels: widths of the conv stack. Defaults to ``(32, 64, 64)``.
+        n_keypoints: spatial-softmax keypoints. Defaults to 32.
+        groups: GroupNorm groups. Defaults to 8.
+
+    Example:
+        >>> enc = ImageEncoder(32)
+        >>> enc(torch.randint(0, 255, (2, 2, 3, 64, 64), dtype=torch.uint8)).shape
+        torch.Size([2, 2, 32])
+    """
+
+    def __init__(
+        self,
+        embed_dim: int,
+        in_channels: int = 3,
+        channels: tuple[int, ...] = (32, 64, 64),
+        n_keypoints: int = 32,
+        groups: int = 8,
+    ) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        prev = in_channels
+        for i, ch in enumerate(channels):
+            layers += [
+                nn.Conv2d(prev, ch, kernel_size=3, stride=2 if i == 0 else 1, padding=1),
+                nn.GroupNorm(min(groups, ch), ch),
+                nn.Mish(),
+            ]
+            prev = ch
+        layers.append(nn.Conv2d(prev, n_keypoints, kernel_size=1))
+        self.in_channels = in_channels
+        self.conv = nn.Sequential(*layers)
+        self.keypoints = SpatialSoftmax()
+        self.proj = nn.Linear(2 * n_keypoints, embed_dim)
+
+    def forward(self, images: Tensor) -> Tensor:
+        if images.dim() != 5 or images.shape[2] != self.in_channels:
+            raise ValueError(
+                f"images must be [B, n_obs_steps, {self.in_channels}, H, W], got {tuple(images.shape)}"
+            )
+        b, n = images.shape[:2]
+        x = images.flatten(0, 1)
+        x = x.float() / 255.0 if not torch.is_floating_point(x) else x
+        kp = self.keypoints(self.conv(x)).flatten(1)
+        return self.proj(kp).view(b, n, -1)
+
+
+class TextProjection(nn.Module):
+    """Linear projection of a text embedding to one token ``[B, Dt] -> [B, 1, D]``.
+
+    Args:
+        text_dim: text embedding width ``Dt``.
+        embed_dim: token width ``D``.
+
+    Example:
+        >>> TextProjection(384, 32)(torch.randn(4, 384)).shape
+        torch.Size([4, 1, 32])
+    """
+
+    def __init__(self, text_dim: int, embed_dim: int) -> None:
+        super().__init__()
+        self.text_dim = text_dim
+        self.proj = nn.Linear(text_dim, embed_dim)
+
+    def forward(self, text_embedding: Tensor) -> Tensor:
+        if text_embedding.dim() != 2 or text_embedding.shape[-1] != self.text_dim:
+            raise ValueError(f"text embedding must be [B, {self.text_dim}], got {tuple(text_embedding.shape)}")
+        # Parameter-free LayerNorm: text encoders differ widely in output scale (CLIP vs MiniLM),
+        # normalising keeps the text token on the scale of the other condition tokens.
+        return F.layer_norm(self.proj(text_embedding), (self.proj.out_features,))[:, None]

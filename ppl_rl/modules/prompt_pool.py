@@ -1,0 +1,378 @@
+"""Pool of primitive prompts, combined by a motion-aware query (PPL's prompt pool).
+
+Components ``P in R^{M x n_layers x Lp x D}``, keys ``K in R^{M x Dq}`` and attention vectors
+``A in R^{M x Dq}``. For a query ``q`` the weights are ``alpha_m = cos(q * A_m, K_m)``
+(elementwise product, raw cosine, no softmax) and the prompt is ``p = sum_m alpha_m P_m``.
+
+The pool grows by stages: each :meth:`PrimitivePromptPool.expand` appends a chunk of components
+initialised orthogonal to the existing ones (as CODA-Prompt does) and
+:meth:`PrimitivePromptPool.freeze_old` leaves only the newest chunk trainable.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_WEIGHTS, SKILL_ID
+
+POOL_MODES = ("open", "scoped")
+
+
+def split_prompt(prompt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Splits a prefix prompt ``[..., Lp, D]`` into key and value halves ``[..., Lp/2, D]`` each.
+
+    The first half is prepended to the attention keys, the second to the values.
+    """
+    lp = prompt.shape[-2]
+    if lp % 2:
+        raise ValueError(f"split_prompt: prompt length (dim -2) must be even, got {lp}")
+    return prompt[..., : lp // 2, :], prompt[..., lp // 2 :, :]
+
+
+def orthogonal_rows(
+    n_rows: int, dim: int, existing: torch.Tensor | None = None, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """``n_rows`` orthonormal vectors of size ``dim``, orthogonal to the rows of ``existing``.
+
+    Gram-Schmidt by QR: random Gaussian rows are projected off the span of ``existing`` and then
+    orthonormalised among themselves (the CODA-Prompt initialisation). Where
+    ``len(existing) + n_rows > dim`` full orthogonality is impossible: the rows are then only
+    orthonormal among themselves (or unit-norm random if ``n_rows > dim``), with a warning.
+
+    Args:
+        n_rows: number of new vectors.
+        dim: their size.
+        existing: ``[n, dim]`` rows to be orthogonal to, or ``None``.
+        generator: random generator for reproducible draws.
+
+    Returns:
+        float32 ``[n_rows, dim]`` with unit-norm rows.
+    """
+    x = torch.randn(n_rows, dim, generator=generator, dtype=torch.float64)
+    n_old = 0 if existing is None else existing.shape[0]
+    if n_old + n_rows > dim:
+        warnings.warn(
+            f"orthogonal_rows: {n_old} existing + {n_rows} new vectors exceed dimension {dim}; "
+            "the new vectors cannot all be orthogonal to the old ones",
+            stacklevel=2,
+        )
+        if n_rows > dim:
+            return F.normalize(x, dim=-1).float()
+        q, _ = torch.linalg.qr(x.T)
+        return q.T.contiguous().float()
+    if n_old:
+        basis, _ = torch.linalg.qr(existing.detach().to(torch.float64).T)  # [dim, n_old]
+        for _ in range(2):  # twice: classical Gram-Schmidt loses orthogonality once
+            x = x - (x @ basis) @ basis.T
+    q, _ = torch.linalg.qr(x.T)  # [dim, n_rows], orthonormal columns
+    return q.T.contiguous().float()
+
+
+class PrimitivePromptPool(TensorDictModuleBase):
+    """Expandable pool of primitive prompts with query-dependent weights.
+
+    Call it on a TensorDict (reads ``PROMPT_QUERY`` and, in ``"scoped"`` mode, ``SKILL_ID``;
+    writes ``PROMPT`` ``[..., n_layers, Lp, D]`` and ``PROMPT_WEIGHTS`` ``[..., M]``) or on a
+    tensor query ``[..., Dq]`` (returns ``(prompt, weights)``).
+
+    Components are stored as one chunk per stage (``nn.ParameterList`` ``P``, ``K``, ``A``) so
+    that a stage's components can be frozen as a whole. In ``"open"`` mode every component takes
+    part; in ``"scoped"`` mode a sample of a registered skill uses only the components that
+    existed when the skill was registered (:meth:`register_skill`), which reproduces the skill's
+    prompts exactly after later expansions. Weights of components out of scope are reported as 0.
+
+    Args:
+        n_components: components of the first chunk (``M_pre``).
+        n_layers: transformer layers that receive a prompt.
+        prompt_length: ``Lp`` (even: first half keys, second half values).
+        embed_dim: transformer width ``D``.
+        query_dim: query size ``Dq``.
+        prompt_init_std: per-entry standard deviation of the initial prompts. Default 0.02.
+        mode: ``"open"`` (default) or ``"scoped"``.
+        scope_key: key holding the skill of each sample in ``"scoped"`` mode (int ids, or
+            strings registered by :meth:`register_skill`). Default ``SKILL_ID``.
+        seed: seed of the initialisation (and of later expansions). Default 0.
+
+    Example:
+        >>> pool = PrimitivePromptPool(20, n_layers=4, prompt_length=8, embed_dim=128, query_dim=64)
+        >>> prompt, alpha = pool(torch.randn(3, 64))
+        >>> prompt.shape, alpha.shape
+        (torch.Size([3, 4, 8, 128]), torch.Size([3, 20]))
+        >>> pool.register_skill(0); pool.expand(5); pool.freeze_old()
+        >>> pool.num_components, pool.num_trainable_parameters()
+        (25, 21120)
+    """
+
+    def __init__(
+        self,
+        n_components: int,
+        n_layers: int,
+        prompt_length: int,
+        embed_dim: int,
+        query_dim: int,
+        prompt_init_std: float = 0.02,
+        mode: str = "open",
+        scope_key: NestedKey = SKILL_ID,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        for name, value in dict(
+            n_components=n_components, n_layers=n_layers, prompt_length=prompt_length,
+            embed_dim=embed_dim, query_dim=query_dim,
+        ).items():
+            if int(value) < 1:
+                raise ValueError(f"PrimitivePromptPool: {name} must be >= 1, got {value}")
+        if prompt_length % 2:
+            raise ValueError(
+                f"PrimitivePromptPool: prompt_length must be even (key half + value half), got {prompt_length}"
+            )
+        self.n_layers, self.prompt_length = int(n_layers), int(prompt_length)
+        self.embed_dim, self.query_dim = int(embed_dim), int(query_dim)
+        self.prompt_init_std = float(prompt_init_std)
+        self.scope_key = scope_key
+        self.in_keys = [PROMPT_QUERY]
+        self.out_keys = [PROMPT, PROMPT_WEIGHTS]
+        self.seed = int(seed)
+        self.P = nn.ParameterList()
+        self.K = nn.ParameterList()
+        self.A = nn.ParameterList()
+        #: skill (int id or instruction string) -> number of components when it was registered.
+        self.skills: dict[int | str, int] = {}
+        self.mode = mode
+        self.expand(n_components)
+
+    # ------------------------------------------------------------------ structure
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @mode.setter
+    def mode(self, value: str) -> None:
+        if value not in POOL_MODES:
+            raise ValueError(f"PrimitivePromptPool: unknown mode {value!r}; valid: {POOL_MODES}")
+        self._mode = value
+        # The scope key is read only in scoped mode; advertise it for TensorDictSequential.
+        self.in_keys = [PROMPT_QUERY] + ([self.scope_key] if value == "scoped" else [])
+
+    @property
+    def num_components(self) -> int:
+        return sum(p.shape[0] for p in self.P)
+
+    @property
+    def chunk_sizes(self) -> list[int]:
+        return [p.shape[0] for p in self.P]
+
+    @property
+    def prompt_dim(self) -> int:
+        return self.n_layers * self.prompt_length * self.embed_dim
+
+    def _new_chunk(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        def existing(plist: nn.ParameterList) -> torch.Tensor | None:
+            return torch.cat([p.detach().reshape(p.shape[0], -1).cpu() for p in plist]) if len(plist) else None
+
+        # Seeded by the stage (number of existing components) so that expanding a reloaded
+        # pool draws the same components as expanding the original one.
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.num_components)
+        # Unit rows of size prompt_dim have entries of std 1/sqrt(prompt_dim): rescale to the
+        # requested per-entry std (scaling keeps them orthogonal).
+        p = orthogonal_rows(n, self.prompt_dim, existing(self.P), g) * (
+            self.prompt_init_std * self.prompt_dim**0.5
+        )
+        k = orthogonal_rows(n, self.query_dim, existing(self.K), g)
+        a = orthogonal_rows(n, self.query_dim, existing(self.A), g)
+        return p.reshape(n, self.n_layers, self.prompt_length, self.embed_dim), k, a
+
+    def expand(self, n: int) -> None:
+        """Appends a chunk of ``n`` components, orthogonal to the existing ones.
+
+        New parameters are trainable; call :meth:`freeze_old` to freeze the others. Build the
+        optimiser after expanding (new parameters are not in an existing optimiser).
+        """
+        if int(n) < 1:
+            raise ValueError(f"PrimitivePromptPool.expand: n must be >= 1, got {n}")
+        p, k, a = self._new_chunk(int(n))
+        device = self.P[0].device if len(self.P) else torch.device("cpu")
+        self.P.append(nn.Parameter(p.to(device)))
+        self.K.append(nn.Parameter(k.to(device)))
+        self.A.append(nn.Parameter(a.to(device)))
+
+    def freeze_old(self) -> None:
+        """Freezes every chunk but the newest (its P, K and A stay trainable)."""
+        last = len(self.P) - 1
+        for plist in (self.P, self.K, self.A):
+            for i, param in enumerate(plist):
+                param.requires_grad_(i == last)
+
+    def unfreeze_all(self) -> None:
+        """Makes every component trainable again (joint pre-training)."""
+        for param in self.parameters():
+            param.requires_grad_(True)
+
+    def num_trainable_parameters(self) -> int:
+        """Number of scalar parameters with ``requires_grad=True``."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    def register_skill(self, skill: int | str) -> int:
+        """Records that ``skill`` (int id or instruction) is learned with the current components.
+
+        Call it at the stage where the skill is learned, after :meth:`expand`. Registering again
+        keeps the first record (a skill's scope never grows).
+
+        Returns:
+            The number of components in the skill's scope.
+        """
+        key = skill if isinstance(skill, str) else int(skill)
+        return self.skills.setdefault(key, self.num_components)
+
+    def scope(self, skill: int | str) -> int:
+        """Number of components used by ``skill`` in ``"scoped"`` mode."""
+        key = skill if isinstance(skill, str) else int(skill)
+        if key not in self.skills:
+            raise KeyError(
+                f"PrimitivePromptPool: skill {skill!r} is not registered (registered: "
+                f"{sorted(self.skills, key=str)}); call register_skill at the stage it is learned"
+            )
+        return self.skills[key]
+
+    # ------------------------------------------------------------------ computation
+    def _combine(self, q: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        # Uses exactly the first n components: slicing (not masking) keeps a scoped skill's
+        # arithmetic identical whatever was appended later, hence bit-for-bit equal outputs.
+        chunks, count = [], 0
+        for i, size in enumerate(self.chunk_sizes):
+            if count >= n:
+                break
+            take = min(size, n - count)
+            chunks.append((self.P[i][:take], self.K[i][:take], self.A[i][:take]))
+            count += take
+        P = torch.cat([c[0] for c in chunks])
+        K = torch.cat([c[1] for c in chunks])
+        A = torch.cat([c[2] for c in chunks])
+        alpha = F.cosine_similarity(q.unsqueeze(-2) * A, K, dim=-1)  # [B, n]
+        # A running sum of elementwise products rather than one matmul: a GEMM's rounding
+        # depends on the batch size and the number of components (blocking), elementwise
+        # arithmetic does not, so a sample's prompt is the same bits in any batch.
+        flat = P.reshape(P.shape[0], -1)
+        prompt = alpha[:, :1] * flat[0]
+        for m in range(1, P.shape[0]):
+            prompt = prompt + alpha[:, m : m + 1] * flat[m]
+        return prompt.reshape(q.shape[0], *P.shape[1:]), alpha
+
+    def compute(
+        self, query: torch.Tensor, skill: torch.Tensor | Sequence[int | str] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Prompt and weights for a tensor query.
+
+        Args:
+            query: float ``[..., Dq]``.
+            skill: per-sample skills for ``"scoped"`` mode: int tensor ``[...]`` or ``[..., 1]``,
+                or a sequence of ids/instructions (flat batch). Ignored in ``"open"`` mode.
+
+        Returns:
+            ``prompt`` ``[..., n_layers, Lp, D]`` and ``weights`` ``[..., M]`` (0 out of scope).
+        """
+        if query.ndim < 1 or query.shape[-1] != self.query_dim:
+            raise ValueError(
+                f"PrimitivePromptPool: {PROMPT_QUERY!r} must be [..., {self.query_dim}], got {tuple(query.shape)}"
+            )
+        lead = query.shape[:-1]
+        q = query.reshape(-1, self.query_dim)
+        m = self.num_components
+        if self.mode == "open":
+            prompt, alpha = self._combine(q, m)
+        else:
+            scopes = self._scopes(skill, q.shape[0])
+            prompt = q.new_zeros(q.shape[0], self.n_layers, self.prompt_length, self.embed_dim)
+            alpha = q.new_zeros(q.shape[0], m)
+            for n in sorted(set(scopes)):
+                idx = torch.tensor([i for i, s in enumerate(scopes) if s == n], device=q.device)
+                p_n, a_n = self._combine(q[idx], n)
+                prompt = prompt.index_copy(0, idx, p_n)
+                alpha = alpha.index_copy(0, idx, F.pad(a_n, (0, m - n)))
+        return (
+            prompt.reshape(*lead, self.n_layers, self.prompt_length, self.embed_dim),
+            alpha.reshape(*lead, m),
+        )
+
+    def _scopes(self, skill: Any, batch: int) -> list[int]:
+        if skill is None:
+            raise ValueError(
+                f"PrimitivePromptPool: mode 'scoped' needs the skill of each sample ({self.scope_key!r})"
+            )
+        if isinstance(skill, torch.Tensor):
+            values = skill.reshape(-1).tolist()
+        elif isinstance(skill, (str, int)):
+            values = [skill]
+        else:
+            values = list(skill)
+        if len(values) == 1 and batch > 1:
+            values = values * batch
+        if len(values) != batch:
+            raise ValueError(
+                f"PrimitivePromptPool: {self.scope_key!r} has {len(values)} entries for a batch of {batch}"
+            )
+        return [self.scope(v) for v in values]
+
+    def forward(
+        self, tensordict: TensorDictBase | torch.Tensor, skill: Any = None
+    ) -> TensorDictBase | tuple[torch.Tensor, torch.Tensor]:
+        """TensorDict in, TensorDict out; or a tensor query in, ``(prompt, weights)`` out."""
+        if isinstance(tensordict, torch.Tensor):
+            return self.compute(tensordict, skill)
+        query = tensordict.get(PROMPT_QUERY, None)
+        if query is None:
+            raise KeyError(f"PrimitivePromptPool: {PROMPT_QUERY!r} not found in {tensordict}")
+        if self.mode == "scoped":
+            skill = tensordict.get(self.scope_key, None)
+            if skill is None:
+                raise KeyError(
+                    f"PrimitivePromptPool: mode 'scoped' needs {self.scope_key!r} in the tensordict"
+                )
+            if not isinstance(skill, torch.Tensor):
+                skill = skill.tolist() if hasattr(skill, "tolist") else skill
+        prompt, alpha = self.compute(query, skill)
+        tensordict.set(PROMPT, prompt)
+        tensordict.set(PROMPT_WEIGHTS, alpha)
+        return tensordict
+
+    # ------------------------------------------------------------------ persistence
+    def get_extra_state(self) -> dict[str, Any]:
+        return {"skills": dict(self.skills), "mode": self.mode, "chunk_sizes": self.chunk_sizes}
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        self.skills = dict(state.get("skills", {}))
+        self.mode = state.get("mode", self.mode)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):  # noqa: D401
+        # A checkpoint taken after more expansions holds more chunks: rebuild the chunk list with
+        # the saved sizes before the ParameterLists (loaded after this method) read them.
+        sizes = []
+        while f"{prefix}P.{len(sizes)}" in state_dict:
+            sizes.append(state_dict[f"{prefix}P.{len(sizes)}"].shape[0])
+        if sizes and sizes != self.chunk_sizes:
+            device = self.P[0].device
+            for name in ("P", "K", "A"):
+                plist = nn.ParameterList(
+                    nn.Parameter(torch.empty_like(state_dict[f"{prefix}{name}.{i}"], device=device))
+                    for i in range(len(sizes))
+                )
+                setattr(self, name, plist)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
+
+    def extra_repr(self) -> str:
+        return (
+            f"chunks={self.chunk_sizes}, n_layers={self.n_layers}, prompt_length={self.prompt_length}, "
+            f"embed_dim={self.embed_dim}, query_dim={self.query_dim}, mode={self.mode!r}, "
+            f"skills={len(self.skills)}"
+        )

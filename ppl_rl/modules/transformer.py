@@ -1,0 +1,342 @@
+"""Diffusion transformer with prefix prompts (``PromptDiT``).
+
+Shaped after Diffusion Policy's ``TransformerForDiffusion`` (Chi et al., 2023) in its
+"time and observation as condition" form: noisy action tokens are embedded with a linear layer and
+a learned position embedding; the condition tokens are ``[diffusion-step embedding, observation
+tokens..., text token]`` with their own learned position embedding and a per-token MLP; a stack of
+pre-LN decoder layers applies causal self-attention over the action tokens (with the layer's
+prefix prompt), cross-attention to the condition tokens, and a feed-forward block (dense, or a
+mixture of experts for the MoE baseline). Unlike Diffusion Policy no memory mask is used: every
+action token sees every condition token.
+
+Cost: everything about the condition except the diffusion-step token depends only on the
+observation, so :meth:`PromptDiT.encode_condition` computes once per action chunk the
+observation/text condition tokens, every layer's cross-attention keys/values for them, and every
+layer's projected prompt, and :meth:`PromptDiT.denoise` reuses them at each denoising step; only the
+one diffusion-step token is projected per step. :meth:`PromptDiT.forward` is the uncached path
+(used in training, one denoising step per sample) and gives the same result.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ppl_rl.modules.attention import CrossAttention, PrefixSelfAttention
+from ppl_rl.modules.moe import FeedForward, MoEFeedForward
+
+__all__ = ["ConditionCache", "DiTDecoderLayer", "PromptDiT", "SinusoidalPosEmb"]
+
+
+class SinusoidalPosEmb(nn.Module):
+    """Sinusoidal embedding of the diffusion step (as in Diffusion Policy / DDPM).
+
+    Args:
+        dim: embedding width (even).
+
+    Example:
+        >>> SinusoidalPosEmb(16)(torch.tensor([0, 10])).shape
+        torch.Size([2, 16])
+    """
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        if dim % 2 != 0:
+            raise ValueError(f"SinusoidalPosEmb needs an even dim, got {dim}")
+        half = dim // 2
+        freqs = torch.exp(torch.arange(half, dtype=torch.float32) * -(math.log(10000.0) / (half - 1)))
+        self.register_buffer("freqs", freqs, persistent=False)
+
+    def forward(self, t: Tensor) -> Tensor:
+        arg = t.to(self.freqs.dtype)[:, None] * self.freqs[None, :]
+        return torch.cat([arg.sin(), arg.cos()], dim=-1)
+
+
+class DiTDecoderLayer(nn.Module):
+    """Pre-LN decoder layer: prefix self-attention -> cross-attention -> feed-forward.
+
+    Args:
+        embed_dim: model width ``D``.
+        n_heads: attention heads.
+        dropout: dropout of attention probabilities and residual branches.
+        causal: causal self-attention over the action tokens.
+        ffn: ``"mlp"`` (dense) or ``"moe"`` (:class:`~ppl_rl.modules.moe.MoEFeedForward`).
+        ffn_mult: hidden width of the feed-forward block in multiples of ``D``.
+        n_experts: experts of the MoE feed-forward.
+        moe_top_k: experts per token of the MoE feed-forward.
+
+    Example:
+        >>> layer = DiTDecoderLayer(32, 4)
+        >>> mem = layer.cross_attn.project_memory(torch.randn(2, 3, 32))
+        >>> layer(torch.randn(2, 16, 32), memory_kv=mem).shape
+        torch.Size([2, 16, 32])
+    """
+
+    def __init__(
+        self,
+        embed_dim: int,
+        n_heads: int,
+        dropout: float = 0.0,
+        causal: bool = True,
+        ffn: str = "mlp",
+        ffn_mult: int = 4,
+        n_experts: int = 8,
+        moe_top_k: int = 2,
+    ) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(embed_dim)
+        self.self_attn = PrefixSelfAttention(embed_dim, n_heads, dropout=dropout, causal=causal)
+        self.norm2 = nn.LayerNorm(embed_dim)
+        self.cross_attn = CrossAttention(embed_dim, n_heads, dropout=dropout)
+        self.norm3 = nn.LayerNorm(embed_dim)
+        if ffn == "mlp":
+            self.ffn: nn.Module = FeedForward(embed_dim, ffn_mult * embed_dim, dropout)
+        elif ffn == "moe":
+            self.ffn = MoEFeedForward(embed_dim, ffn_mult * embed_dim, n_experts, moe_top_k, dropout)
+        else:
+            raise ValueError(f"unknown ffn {ffn!r}; valid: 'mlp', 'moe'")
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(
+        self,
+        x: Tensor,
+        memory_kv: tuple[Tensor, Tensor],
+        prompt: Tensor | None = None,
+        prompt_kv: tuple[Tensor, Tensor] | None = None,
+    ) -> Tensor:
+        """One layer over action tokens ``x [B, T, D]``.
+
+        Args:
+            x: action tokens.
+            memory_kv: projected condition keys/values of this layer's cross-attention.
+            prompt: this layer's raw prompt ``[B, Lp, D]`` or ``None``.
+            prompt_kv: this layer's projected prompt (takes precedence over ``prompt``).
+        """
+        x = x + self.dropout(self.self_attn(self.norm1(x), prompt=prompt, prompt_kv=prompt_kv))
+        x = x + self.dropout(self.cross_attn(self.norm2(x), memory_kv=memory_kv))
+        return x + self.dropout(self.ffn(self.norm3(x)))
+
+
+@dataclass
+class ConditionCache:
+    """Per-chunk cache of everything that depends on the observation only.
+
+    Attributes:
+        memory_kv: per layer, the cross-attention keys/values ``[B, H, Tc, Dh]`` of the
+            observation/text condition tokens (the diffusion-step token is added per step).
+        prompt_kv: per layer, the projected prefix keys/values ``[B, H, Lp/2, Dh]`` or ``None``.
+        batch_size: ``B``.
+    """
+
+    memory_kv: list[tuple[Tensor, Tensor]]
+    prompt_kv: list[tuple[Tensor, Tensor] | None]
+    batch_size: int
+
+
+class PromptDiT(nn.Module):
+    """Diffusion transformer over action chunks with per-layer prefix prompts.
+
+    Args:
+        action_dim: action width ``A``.
+        horizon: action tokens per chunk ``T``.
+        n_cond_tokens: observation/text condition tokens ``Tc`` (the diffusion-step token is
+            added internally).
+        embed_dim: model width ``D``. Defaults to 128.
+        n_layers: decoder layers. Defaults to 4.
+        n_heads: attention heads. Defaults to 4.
+        dropout: attention/residual dropout. Defaults to 0.1.
+        emb_dropout: dropout on the input embeddings. Defaults to 0.
+        causal: causal self-attention over action tokens. Defaults to ``True``.
+        ffn: ``"mlp"`` or ``"moe"``. Defaults to ``"mlp"``.
+        ffn_mult: feed-forward hidden width in multiples of ``D``. Defaults to 4.
+        n_experts: experts per MoE layer. Defaults to 8.
+        moe_top_k: experts per token. Defaults to 2.
+
+    Example:
+        >>> dit = PromptDiT(action_dim=4, horizon=16, n_cond_tokens=3, embed_dim=32, n_layers=2)
+        >>> x, t, cond = torch.randn(2, 16, 4), torch.tensor([3, 7]), torch.randn(2, 3, 32)
+        >>> prompt = torch.randn(2, 2, 8, 32)  # [B, n_layers, Lp, D]
+        >>> dit(x, t, cond, prompt).shape
+        torch.Size([2, 16, 4])
+        >>> cache = dit.encode_condition(cond, prompt)  # once per chunk
+        >>> dit.denoise(x, t, cache).shape  # at every denoising step
+        torch.Size([2, 16, 4])
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        horizon: int,
+        n_cond_tokens: int,
+        embed_dim: int = 128,
+        n_layers: int = 4,
+        n_heads: int = 4,
+        dropout: float = 0.1,
+        emb_dropout: float = 0.0,
+        causal: bool = True,
+        ffn: str = "mlp",
+        ffn_mult: int = 4,
+        n_experts: int = 8,
+        moe_top_k: int = 2,
+    ) -> None:
+        super().__init__()
+        if n_cond_tokens < 0:
+            raise ValueError(f"n_cond_tokens must be >= 0, got {n_cond_tokens}")
+        self.action_dim = action_dim
+        self.horizon = horizon
+        self.n_cond_tokens = n_cond_tokens
+        self.embed_dim = embed_dim
+        self.n_layers = n_layers
+        self.n_heads = n_heads
+        self.ffn_type = ffn
+
+        self.input_emb = nn.Linear(action_dim, embed_dim)
+        self.pos_emb = nn.Parameter(torch.zeros(1, horizon, embed_dim))
+        self.time_emb = SinusoidalPosEmb(embed_dim)
+        self.cond_pos_emb = nn.Parameter(torch.zeros(1, 1 + n_cond_tokens, embed_dim))
+        # Per-token condition MLP (Diffusion Policy's n_cond_layers=0 encoder): token-wise, so the
+        # observation tokens can be encoded once per chunk and the step token once per step.
+        self.cond_encoder = nn.Sequential(
+            nn.Linear(embed_dim, 4 * embed_dim), nn.Mish(), nn.Linear(4 * embed_dim, embed_dim)
+        )
+        self.drop = nn.Dropout(emb_dropout)
+        self.layers = nn.ModuleList(
+            DiTDecoderLayer(embed_dim, n_heads, dropout, causal, ffn, ffn_mult, n_experts, moe_top_k)
+            for _ in range(n_layers)
+        )
+        self.ln_f = nn.LayerNorm(embed_dim)
+        self.head = nn.Linear(embed_dim, action_dim)
+        self.apply(self._init_weights)
+        nn.init.normal_(self.pos_emb, std=0.02)
+        nn.init.normal_(self.cond_pos_emb, std=0.02)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        # Same initialisation as Diffusion Policy's transformer.
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.LayerNorm):
+            nn.init.ones_(module.weight)
+            nn.init.zeros_(module.bias)
+
+    # ------------------------------------------------------------------ checks
+    def _check_cond(self, cond: Tensor) -> None:
+        if cond.dim() != 3 or cond.shape[1:] != (self.n_cond_tokens, self.embed_dim):
+            raise ValueError(
+                f"cond must be [B, {self.n_cond_tokens}, {self.embed_dim}], got {tuple(cond.shape)}"
+            )
+
+    def _layer_prompts(self, prompt: Tensor | None, batch: int) -> list[Tensor | None]:
+        if prompt is None or prompt.shape[-2] == 0:
+            return [None] * self.n_layers
+        if prompt.dim() != 4 or prompt.shape[1] != self.n_layers or prompt.shape[3] != self.embed_dim:
+            raise ValueError(
+                f"prompt must be [B, n_layers={self.n_layers}, Lp, D={self.embed_dim}], "
+                f"got {tuple(prompt.shape)}"
+            )
+        if prompt.shape[0] not in (1, batch):
+            raise ValueError(f"prompt batch {prompt.shape[0]} does not match batch {batch}")
+        return list(prompt.unbind(dim=1))
+
+    def _timesteps(self, timestep: Tensor | int, batch: int, device: torch.device) -> Tensor:
+        if not torch.is_tensor(timestep):
+            timestep = torch.tensor([timestep], device=device)
+        if timestep.dim() == 0:
+            timestep = timestep[None]
+        if timestep.dim() != 1 or timestep.shape[0] not in (1, batch):
+            raise ValueError(f"timestep must be a scalar or [B={batch}], got {tuple(timestep.shape)}")
+        return timestep.to(device).expand(batch)
+
+    def _embed_actions(self, sample: Tensor) -> Tensor:
+        if sample.dim() != 3 or sample.shape[1:] != (self.horizon, self.action_dim):
+            raise ValueError(
+                f"noisy action must be [B, {self.horizon}, {self.action_dim}], got {tuple(sample.shape)}"
+            )
+        return self.drop(self.input_emb(sample) + self.pos_emb)
+
+    def _step_token(self, timestep: Tensor) -> Tensor:
+        return self.cond_encoder(self.drop(self.time_emb(timestep)[:, None] + self.cond_pos_emb[:, :1]))
+
+    def _decode(self, x: Tensor, memory_kv, prompts=None, prompt_kv=None) -> Tensor:
+        for i, layer in enumerate(self.layers):
+            x = layer(
+                x,
+                memory_kv=memory_kv[i],
+                prompt=None if prompts is None else prompts[i],
+                prompt_kv=None if prompt_kv is None else prompt_kv[i],
+            )
+        return self.head(self.ln_f(x))
+
+    # ------------------------------------------------------------------ API
+    def forward(
+        self, sample: Tensor, timestep: Tensor | int, cond: Tensor, prompt: Tensor | None = None
+    ) -> Tensor:
+        """Predict the noise of ``sample`` (uncached path).
+
+        Args:
+            sample: noisy normalised action chunk ``[B, T, A]``.
+            timestep: diffusion step, scalar or ``[B]``.
+            cond: observation/text condition tokens ``[B, Tc, D]``.
+            prompt: prefix prompts ``[B, n_layers, Lp, D]`` (or batch 1, broadcast), or ``None``.
+
+        Returns:
+            Predicted noise ``[B, T, A]``.
+        """
+        b = sample.shape[0]
+        self._check_cond(cond)
+        t = self._timesteps(timestep, b, sample.device)
+        tokens = torch.cat([self.time_emb(t)[:, None], cond], dim=1)
+        memory = self.cond_encoder(self.drop(tokens + self.cond_pos_emb))
+        memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
+        return self._decode(self._embed_actions(sample), memory_kv, prompts=self._layer_prompts(prompt, b))
+
+    def encode_condition(self, cond: Tensor, prompt: Tensor | None = None) -> ConditionCache:
+        """Encode what depends on the observation only, once per action chunk.
+
+        Args:
+            cond: observation/text condition tokens ``[B, Tc, D]``.
+            prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
+
+        Returns:
+            A :class:`ConditionCache` for :meth:`denoise`.
+        """
+        self._check_cond(cond)
+        b = cond.shape[0]
+        memory = self.cond_encoder(self.drop(cond + self.cond_pos_emb[:, 1:]))
+        memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
+        prompt_kv = [
+            layer.self_attn.project_prompt(p) for layer, p in zip(self.layers, self._layer_prompts(prompt, b))
+        ]
+        return ConditionCache(memory_kv=memory_kv, prompt_kv=prompt_kv, batch_size=b)
+
+    def denoise(self, sample: Tensor, timestep: Tensor | int, cache: ConditionCache) -> Tensor:
+        """Predict the noise of ``sample`` reusing a per-chunk :class:`ConditionCache`.
+
+        Args:
+            sample: noisy normalised action chunk ``[B, T, A]``.
+            timestep: diffusion step, scalar or ``[B]``.
+            cache: from :meth:`encode_condition` on the same batch.
+
+        Returns:
+            Predicted noise ``[B, T, A]``.
+        """
+        b = sample.shape[0]
+        if cache.batch_size != b:
+            raise ValueError(f"cache was built for batch {cache.batch_size}, sample has batch {b}")
+        step = self._step_token(self._timesteps(timestep, b, sample.device))
+        memory_kv = []
+        for layer, (k, v) in zip(self.layers, cache.memory_kv):
+            k_t, v_t = layer.cross_attn.project_memory(step)
+            memory_kv.append((torch.cat([k_t, k], dim=2), torch.cat([v_t, v], dim=2)))
+        return self._decode(self._embed_actions(sample), memory_kv, prompt_kv=cache.prompt_kv)
+
+    def moe_balance_loss(self) -> Tensor | None:
+        """Mean over layers of the MoE load-balancing losses of the last pass (``None`` if dense)."""
+        losses = [layer.ffn.aux_loss for layer in self.layers if isinstance(layer.ffn, MoEFeedForward)]
+        losses = [loss for loss in losses if loss is not None]
+        return torch.stack(losses).mean() if losses else None

@@ -1,0 +1,330 @@
+"""Run folders: configuration guard, atomic checkpoints and a resumable progress journal.
+
+A run folder holds::
+
+    <run>/config.json          the configuration the run was created with
+    <run>/state.json           the progress journal (which pipeline steps are done, with payloads)
+    <run>/checkpoints/<name>.pt          checkpoints (torch.save)
+    <run>/checkpoints/<name>.pt.sha256   their digests
+
+Every file is written atomically (temporary file in the same folder, ``fsync``, ``os.replace``), so
+a crash leaves either the previous file or the new one, never a torn one. A checkpoint's digest is
+checked on load, so a truncated or corrupted file is detected and named in the error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = [
+    "RunDir",
+    "ConfigMismatchError",
+    "CheckpointError",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "config_diff",
+]
+
+CONFIG_FILE = "config.json"
+STATE_FILE = "state.json"
+CHECKPOINT_DIR = "checkpoints"
+_DIGEST_SUFFIX = ".sha256"
+
+
+class ConfigMismatchError(ValueError):
+    """An existing run folder was opened with a different configuration."""
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, truncated or corrupted."""
+
+
+def _fsync_dir(path: Path) -> None:
+    # Makes the rename itself durable; not available on every platform (e.g. Windows).
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Writes ``data`` to ``path`` atomically (tmp in the same folder + fsync + ``os.replace``).
+
+    Args:
+        path: destination file; its folder is created if needed.
+        data: the bytes to write.
+
+    Returns:
+        The destination path.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Writes ``text`` (UTF-8) to ``path`` atomically; see :func:`atomic_write_bytes`."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Writes ``obj`` as indented JSON to ``path`` atomically (``NaN`` is refused)."""
+    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, Mapping) and v:
+            out.update(_flatten(v, key))
+        else:
+            out[key] = v
+    return out
+
+
+_MISSING = "<missing>"
+
+
+def config_diff(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """Lists the differences between two (nested) configurations as ``"key: old -> new"`` lines.
+
+    Keys of nested dicts are joined with dots; a key present on one side only shows ``<missing>``
+    on the other. Both sides are compared after a JSON round trip, so tuples equal lists.
+    """
+    a = _flatten(json.loads(json.dumps(old, default=str)))
+    b = _flatten(json.loads(json.dumps(new, default=str)))
+    lines = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key, _MISSING), b.get(key, _MISSING)
+        if va != vb:
+            lines.append(f"{key}: {va!r} -> {vb!r}")
+    return lines
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _read_digests(sidecar: Path) -> list[str]:
+    # The first line is the latest digest; a second one is accepted only during a save (see
+    # RunDir.save_checkpoint) so that the previous checkpoint stays valid until it is replaced.
+    if not sidecar.exists():
+        return []
+    return [line.strip() for line in sidecar.read_text().splitlines() if line.strip()]
+
+
+class RunDir:
+    """A run folder with a configuration guard, atomic checkpoints and a progress journal.
+
+    Args:
+        path: the run folder.
+        config: the run's configuration (JSON-serialisable dict).
+        resume: when the folder already holds a run with the same configuration, continue it
+            (default). With ``resume=False`` an existing run raises ``FileExistsError`` unless
+            ``overwrite=True``.
+        overwrite: delete an existing run folder and start afresh. Never implied.
+
+    Raises:
+        ConfigMismatchError: the folder holds a run created with another configuration; the
+            message lists every difference as ``key: old -> new``.
+        FileExistsError: the folder holds a run and neither ``resume`` nor ``overwrite`` is set.
+
+    Example:
+        >>> import tempfile
+        >>> run = RunDir(tempfile.mkdtemp() + "/run", {"lr": 1e-3})
+        >>> run.mark_done("demos", {"n": 10})
+        >>> run.is_done("demos"), run.payload("demos")
+        (True, {'n': 10})
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        config: Mapping[str, Any],
+        resume: bool = True,
+        overwrite: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        self.config = json.loads(json.dumps(dict(config), default=str))
+        cfg_file = self.path / CONFIG_FILE
+        if cfg_file.exists():
+            if overwrite:
+                shutil.rmtree(self.path)
+            elif not resume:
+                raise FileExistsError(
+                    f"Run folder {self.path} already holds a run; pass resume=True to continue it "
+                    "or overwrite=True to delete it."
+                )
+            else:
+                old = json.loads(cfg_file.read_text())
+                diff = config_diff(old, self.config)
+                if diff:
+                    raise ConfigMismatchError(
+                        f"Run folder {self.path} was created with a different configuration "
+                        f"(key: old -> new):\n  " + "\n  ".join(diff)
+                        + "\nUse another run folder, or overwrite=True to start afresh."
+                    )
+        self.path.mkdir(parents=True, exist_ok=True)
+        if not cfg_file.exists():
+            atomic_write_json(cfg_file, self.config)
+        self._state = self._read_state()
+
+    # --- journal -------------------------------------------------------------------------------
+    @property
+    def state_file(self) -> Path:
+        return self.path / STATE_FILE
+
+    def _read_state(self) -> dict[str, Any]:
+        if not self.state_file.exists():
+            return {"done": {}}
+        try:
+            state = json.loads(self.state_file.read_text())
+        except json.JSONDecodeError as e:
+            raise RuntimeError(f"Progress journal {self.state_file} is not valid JSON: {e}") from e
+        if not isinstance(state, dict) or not isinstance(state.get("done"), dict):
+            raise RuntimeError(f"Progress journal {self.state_file} lacks a 'done' mapping.")
+        return state
+
+    def is_done(self, step: str) -> bool:
+        """Whether the pipeline step ``step`` (e.g. ``"pretrain"``, ``"stage/1/eval"``) is done."""
+        return step in self._state["done"]
+
+    def mark_done(self, step: str, payload: Any = None) -> None:
+        """Records ``step`` as done with a JSON-serialisable ``payload``; written atomically."""
+        json.dumps(payload, allow_nan=False)  # fail before touching the journal
+        self._state["done"][step] = {"payload": payload}
+        atomic_write_json(self.state_file, self._state)
+
+    def payload(self, step: str) -> Any:
+        """The payload recorded with ``step``.
+
+        Raises:
+            KeyError: the step is not done; the message lists the steps that are.
+        """
+        if step not in self._state["done"]:
+            raise KeyError(f"Step '{step}' is not done; done steps: {sorted(self._state['done'])}.")
+        return self._state["done"][step]["payload"]
+
+    def done_steps(self) -> list[str]:
+        """Steps done so far, in the order they were marked."""
+        return list(self._state["done"])
+
+    # --- checkpoints ---------------------------------------------------------------------------
+    def checkpoint_path(self, name: str) -> Path:
+        """Path of checkpoint ``name`` (``.pt`` appended when missing)."""
+        if not name or "/" in name or name.startswith("."):
+            raise ValueError(f"Invalid checkpoint name {name!r}: use a plain file name.")
+        if not name.endswith(".pt"):
+            name = name + ".pt"
+        return self.path / CHECKPOINT_DIR / name
+
+    def save_checkpoint(self, name: str, obj: Any) -> Path:
+        """Saves ``obj`` with ``torch.save`` atomically, with a sha256 digest sidecar.
+
+        Order of operations, so that a crash at any point leaves a loadable checkpoint (the
+        previous one or the new one) and never deletes the previous good one early:
+
+        1. ``torch.save`` to a temporary file in the same folder, ``fsync``, hash it;
+        2. atomically write the sidecar listing both the new digest and the previous one;
+        3. ``os.replace`` the temporary file onto the checkpoint;
+        4. atomically rewrite the sidecar with the new digest only.
+
+        Returns:
+            The checkpoint's path.
+        """
+        path = self.checkpoint_path(name)
+        sidecar = Path(str(path) + _DIGEST_SUFFIX)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(obj, f)
+                f.flush()
+                os.fsync(f.fileno())
+            digest = _sha256_file(Path(tmp))
+            # Keep accepting the file now in place, if it is a good one (hashing it, not trusting the
+            # sidecar's first line, which may name a save that crashed before its rename).
+            previous = []
+            if path.exists():
+                current = _sha256_file(path)
+                if current in _read_digests(sidecar):
+                    previous = [current]
+            atomic_write_text(sidecar, "\n".join([digest, *previous]) + "\n")
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        _fsync_dir(path.parent)
+        atomic_write_text(sidecar, digest + "\n")
+        return path
+
+    def has_checkpoint(self, name: str) -> bool:
+        """Whether checkpoint ``name`` exists (with its digest)."""
+        path = self.checkpoint_path(name)
+        return path.exists() and Path(str(path) + _DIGEST_SUFFIX).exists()
+
+    def load_checkpoint(self, name: str, map_location: Any = "cpu", weights_only: bool = False) -> Any:
+        """Loads checkpoint ``name`` after checking its sha256 digest.
+
+        Args:
+            name: checkpoint name.
+            map_location: passed to ``torch.load``.
+            weights_only: passed to ``torch.load`` (``False`` by default: checkpoints hold
+                normalisation stats and configs next to tensors, all written by this package).
+
+        Raises:
+            CheckpointError: missing file or digest, or a digest mismatch (truncated or corrupted
+                file); the message names the file.
+        """
+        path = self.checkpoint_path(name)
+        sidecar = Path(str(path) + _DIGEST_SUFFIX)
+        if not path.exists():
+            raise CheckpointError(f"Checkpoint {path} does not exist.")
+        if not sidecar.exists():
+            raise CheckpointError(f"Checkpoint {path} has no digest file {sidecar.name}; it may be incomplete.")
+        accepted = _read_digests(sidecar)
+        actual = _sha256_file(path)
+        if actual not in accepted:
+            raise CheckpointError(
+                f"Checkpoint {path} is corrupted or truncated: sha256 {actual[:12]}... does not "
+                f"match the recorded {accepted[0][:12] if accepted else '<none>'}... "
+                f"({path.stat().st_size} bytes)."
+            )
+        return torch.load(path, map_location=map_location, weights_only=weights_only)
+
+    def __repr__(self) -> str:
+        return f"RunDir({str(self.path)!r}, done={self.done_steps()})"

@@ -1,0 +1,224 @@
+"""DiffusionPolicy, DiffusionActor (action queue), Normalizer, encoders and EMA."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
+from ppl_rl.modules.actor import EMA, DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
+from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
+from ppl_rl.modules.normalize import Normalizer
+
+S, A, DT = 6, 4, 16
+STATS = {
+    STATE: dict(min=-2 * torch.ones(S), max=2 * torch.ones(S), mean=torch.zeros(S), std=torch.ones(S)),
+    ACTION: dict(min=-torch.ones(A), max=torch.ones(A), mean=torch.zeros(A), std=torch.ones(A)),
+}
+
+
+def _policy(**kw) -> DiffusionPolicy:
+    cfg = dict(state_dim=S, action_dim=A, text_dim=DT, embed_dim=32, n_layers=2, n_heads=4)
+    policy = DiffusionPolicy(**{**cfg, **kw})
+    policy.set_normalization_stats(STATS)
+    return policy.eval()
+
+
+def _obs(b: int) -> TensorDict:
+    return TensorDict({STATE_HISTORY: torch.randn(b, 2, S), TEXT_EMBEDDING: torch.randn(b, DT)}, [b])
+
+
+# ---------------------------------------------------------------- normaliser
+@pytest.mark.parametrize("mode", ["min_max", "mean_std"])
+def test_normalizer_round_trip(mode):
+    stats = {"x": dict(min=torch.tensor([0.0, -3.0, 5.0]), max=torch.tensor([2.0, 3.0, 5.0]),
+                       mean=torch.tensor([1.0, 0.0, 5.0]), std=torch.tensor([0.5, 2.0, 0.0]))}
+    norm = Normalizer({"x": mode}, {"x": [3]}, stats=stats)
+    x = torch.randn(7, 3) + torch.tensor([1.0, 0.0, 5.0])
+    assert torch.allclose(norm.unnormalize("x", norm.normalize("x", x)), x, atol=1e-4)
+    if mode == "min_max":
+        y = norm.normalize("x", torch.tensor([[0.0, -3.0, 5.0], [2.0, 3.0, 5.0]]))
+        assert torch.allclose(y, torch.tensor([[-1.0, -1.0, 0.0], [1.0, 1.0, 0.0]]))  # constant dim -> 0
+
+
+def test_normalizer_errors_and_state_dict():
+    norm = Normalizer({"x": "min_max"}, {"x": [2]})
+    with pytest.raises(RuntimeError, match="not set"):
+        norm.normalize("x", torch.zeros(2))
+    with pytest.raises(KeyError, match="unknown normalised key"):
+        norm.normalize("y", torch.zeros(2))
+    with pytest.raises(ValueError, match="shape"):
+        norm.set_stats({"x": dict(min=torch.zeros(3), max=torch.ones(3))})
+    with pytest.raises(KeyError, match="'max'"):
+        norm.set_stats({"x": dict(min=torch.zeros(2))})
+    norm.set_stats({"x": dict(min=torch.zeros(2), max=torch.ones(2))})
+    fresh = Normalizer({"x": "min_max"}, {"x": [2]})
+    fresh.load_state_dict(norm.state_dict())
+    assert torch.equal(fresh.normalize("x", torch.ones(2)), torch.ones(2))
+
+
+def test_encoders_shapes():
+    assert StateEncoder(S, 32)(torch.randn(3, 2, S)).shape == (3, 2, 32)
+    assert ImageEncoder(32, groups=4, channels=(8, 8))(torch.randint(0, 255, (3, 2, 3, 32, 32), dtype=torch.uint8)).shape == (3, 2, 32)
+    assert TextProjection(DT, 32)(torch.randn(3, DT)).shape == (3, 1, 32)
+    with pytest.raises(ValueError, match="state history"):
+        StateEncoder(S, 32)(torch.randn(3, S))
+
+
+# ---------------------------------------------------------------- policy
+def test_config_validation():
+    with pytest.raises(ValueError, match="n_action_steps"):
+        DiffusionPolicyConfig(state_dim=S, action_dim=A, n_action_steps=17)
+    with pytest.raises(ValueError, match="ffn"):
+        DiffusionPolicyConfig(state_dim=S, action_dim=A, ffn="dense")
+    assert DiffusionPolicyConfig(state_dim=S, action_dim=A, text_dim=DT, image_shape=(3, 32, 32)).n_cond_tokens == 5
+
+
+def test_predict_chunk_shapes_and_seeded_determinism():
+    policy = _policy()
+    obs, prompt = _obs(3), torch.randn(3, 2, 8, 32)
+    a = policy.predict_chunk(obs, prompt, generator=torch.Generator().manual_seed(0))
+    b = policy.predict_chunk(obs, prompt, generator=torch.Generator().manual_seed(0))
+    c = policy.predict_chunk(obs, prompt, generator=torch.Generator().manual_seed(1))
+    assert a.shape == (3, 16, A)
+    assert torch.equal(a, b) and not torch.allclose(a, c)
+    assert (a.abs() <= 1.0 + 1e-5).all()  # clip_sample keeps actions in the data range
+
+
+def test_policy_with_images_and_missing_keys():
+    policy = _policy(image_shape=(3, 32, 32))
+    obs = _obs(2)
+    with pytest.raises(KeyError, match="image"):
+        policy.predict_chunk(obs)
+    obs[IMAGE] = torch.randint(0, 255, (2, 2, 3, 32, 32), dtype=torch.uint8)
+    assert policy.predict_chunk(obs).shape == (2, 16, A)
+    with pytest.raises(KeyError, match="text_embedding"):
+        _policy().predict_chunk(TensorDict({STATE_HISTORY: torch.randn(2, 2, S)}, [2]))
+
+
+def test_unset_stats_raise():
+    policy = DiffusionPolicy(state_dim=S, action_dim=A, embed_dim=32, n_layers=1)
+    with pytest.raises(RuntimeError, match="not set"):
+        policy.predict_chunk({STATE_HISTORY: torch.randn(1, 2, S)})
+
+
+def test_save_load_round_trip(tmp_path):
+    policy = _policy()
+    path = tmp_path / "policy.pt"
+    torch.save({"config": policy.config.to_dict(), "state_dict": policy.state_dict()}, path)
+    ckpt = torch.load(path)
+    loaded = DiffusionPolicy(DiffusionPolicyConfig(**ckpt["config"])).eval()
+    loaded.load_state_dict(ckpt["state_dict"])  # stats come back from the buffers
+    obs = _obs(2)
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    assert torch.equal(loaded.predict_chunk(obs, generator=g()), policy.predict_chunk(obs, generator=g()))
+
+
+# ---------------------------------------------------------------- actor
+class _CountingPolicy:
+    """Wraps predict_chunk to count planning calls and remember the batch sizes."""
+
+    def __init__(self, policy):
+        self.calls = []
+        self.inner = policy.predict_chunk
+
+        def predict(obs, prompt=None, generator=None):
+            self.calls.append((obs.batch_size[0], None if prompt is None else prompt.shape))
+            return self.inner(obs, prompt, generator)
+
+        policy.predict_chunk = predict
+
+
+def test_actor_queue_executes_n_action_steps_then_replans():
+    policy = _policy()
+    counter = _CountingPolicy(policy)
+    actor = DiffusionActor(policy, seed=0)
+    assert actor.out_keys == [ACTION_CHUNK, ACTION]
+    td = TensorDict({STATE_HISTORY: torch.randn(2, S), TEXT_EMBEDDING: torch.randn(DT)}, [])  # unbatched
+    actions, chunks = [], []
+    for _ in range(9):
+        out = actor(td.clone())
+        actions.append(out[ACTION])
+        chunks.append(out[ACTION_CHUNK])
+    assert out[ACTION].shape == (A,) and out[ACTION_CHUNK].shape == (16, A)
+    assert len(counter.calls) == 2  # planned at step 0 and step 8
+    for i in range(8):
+        assert torch.equal(actions[i], chunks[0][i])  # executes chunk[0:n_action_steps]
+    assert torch.equal(actions[8], chunks[8][0]) and not torch.equal(chunks[8], chunks[0])
+
+
+def test_actor_is_init_resets_only_flagged_elements_and_batch_change_resets():
+    policy = _policy()
+    counter = _CountingPolicy(policy)
+    actor = DiffusionActor(policy, n_action_steps=4, seed=0)
+    td = _obs(3)
+    td["is_init"] = torch.tensor([[True], [True], [True]])
+    actor(td.clone())
+    td["is_init"] = torch.tensor([[False], [True], [False]])
+    out = actor(td.clone())
+    assert counter.calls[-1][0] == 1 and len(counter.calls) == 2
+    assert torch.equal(out[ACTION][1], out[ACTION_CHUNK][1, 0])  # element 1 restarted its chunk
+    assert torch.equal(out[ACTION][0], out[ACTION_CHUNK][0, 1])  # element 0 went on
+    td["is_init"] = torch.zeros(3, 1, dtype=torch.bool)
+    actor(td.clone())
+    actor(td.clone())
+    assert len(counter.calls) == 2
+    actor(td.clone())  # elements 0 and 2 have executed n_action_steps=4 actions
+    assert counter.calls[-1][0] == 2
+    actor(_obs(5))  # new batch size: everybody re-plans
+    assert counter.calls[-1][0] == 5
+
+
+def test_actor_prompt_module_runs_once_per_chunk():
+    policy = _policy()
+    counter = _CountingPolicy(policy)
+    runs = []
+
+    class FakePromptModule(torch.nn.Module):
+        in_keys = [TEXT_EMBEDDING]
+        out_keys = [PROMPT]
+
+        def forward(self, td):
+            runs.append(td.batch_size[0])
+            td[PROMPT] = td[TEXT_EMBEDDING][:, None, None, :].expand(-1, 2, 8, -1).repeat(1, 1, 1, 2)
+            return td
+
+    actor = DiffusionActor(policy, prompt_module=FakePromptModule(), seed=0)
+    td = _obs(2)
+    for _ in range(8):
+        actor(td.clone())
+    assert runs == [2] and counter.calls[0][1] == (2, 2, 8, 32)
+
+
+def test_actor_seeded_sampling_is_reproducible():
+    policy = _policy()
+    td = _obs(2)
+    a = DiffusionActor(policy, seed=7)(td.clone())[ACTION_CHUNK]
+    b = DiffusionActor(policy, seed=7)(td.clone())[ACTION_CHUNK]
+    assert torch.equal(a, b)
+
+
+# ---------------------------------------------------------------- EMA
+def test_ema_update_copy_and_context():
+    net = torch.nn.Linear(3, 2)
+    ema = EMA(net, decay=0.5)
+    start = net.weight.detach().clone()
+    with torch.no_grad():
+        net.weight.add_(1.0)
+    ema.update()  # first update copies
+    with torch.no_grad():
+        net.weight.add_(1.0)
+    ema.update()
+    expected = start + 1.5
+    with ema.average_parameters():
+        assert torch.allclose(net.weight, expected)
+    assert torch.allclose(net.weight, start + 2.0)  # restored
+    state = ema.state_dict()
+    other = EMA(torch.nn.Linear(3, 2), decay=0.5)
+    other.load_state_dict(state)
+    target = torch.nn.Linear(3, 2)
+    other.copy_to(target)
+    assert torch.allclose(target.weight, expected)
+    with pytest.raises(RuntimeError, match="build a new EMA"):
+        ema.copy_to(torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.Linear(2, 2)))

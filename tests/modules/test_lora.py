@@ -1,0 +1,73 @@
+"""Task-specific LoRA adapters: isolation between tasks and from the backbone."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ppl_rl.modules.lora import TaskLoRA
+from ppl_rl.modules.transformer import PromptDiT
+
+
+def _inputs():
+    g = torch.Generator().manual_seed(1)
+    return (torch.randn(4, 16, 4, generator=g), torch.randint(0, 100, (4,), generator=g),
+            torch.randn(4, 3, 32, generator=g))
+
+
+def _train(model, lora, steps=5):
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=1e-2)
+    x, t, cond = _inputs()
+    for _ in range(steps):
+        opt.zero_grad()
+        model(x, t, cond).square().mean().backward()
+        opt.step()
+
+
+def test_adapters_are_isolated():
+    dit = PromptDiT(action_dim=4, horizon=16, n_cond_tokens=3, embed_dim=32, n_layers=2, dropout=0.0)
+    x, t, cond = _inputs()
+    plain = dit(x, t, cond).detach()
+    backbone = {n: p.detach().clone() for n, p in dit.named_parameters()}
+
+    lora = TaskLoRA(dit, rank=8)
+    lora.add_adapter("task_a")
+    # 2 layers x 2 attentions x 4 projections, A and B each.
+    assert len(lora.adapter_parameters("task_a")) == 2 * 2 * 4 * 2
+    assert torch.equal(dit(x, t, cond), plain)  # B starts at zero
+    _train(dit, lora)
+    out_a = dit(x, t, cond).detach()
+    assert not torch.allclose(out_a, plain)
+    state_a = lora.adapter_state_dict("task_a")
+
+    lora.add_adapter("task_b")
+    trainable = {n for n, p in dit.named_parameters() if p.requires_grad}
+    assert trainable == set(lora.adapter_parameters("task_b"))
+    x2, t2, cond2 = _inputs()
+    dit.zero_grad(set_to_none=True)
+    dit(x2, t2, cond2).square().mean().backward()
+    for n, p in dit.named_parameters():
+        assert (p.grad is not None) == (n in trainable), n
+    dit.zero_grad(set_to_none=True)
+    _train(dit, lora)
+
+    for n, v in lora.adapter_state_dict("task_a").items():
+        assert torch.equal(v, state_a[n])
+    for n, p in dit.named_parameters():
+        if "lora_" not in n:
+            assert torch.equal(p, backbone[n.replace(".base_layer", "")]), n
+    lora.set_adapter("task_a", trainable=False)
+    assert not any(p.requires_grad for p in dit.parameters())
+    assert torch.equal(dit(x, t, cond), out_a)  # bit-identical
+
+
+def test_adapter_errors():
+    dit = PromptDiT(action_dim=4, horizon=16, n_cond_tokens=3, embed_dim=32, n_layers=1)
+    lora = TaskLoRA(dit)
+    lora.add_adapter("a")
+    with pytest.raises(ValueError, match="already exists"):
+        lora.add_adapter("a")
+    with pytest.raises(KeyError, match="unknown adapter"):
+        lora.set_adapter("b")
+    assert lora.num_parameters("a") == 2 * 4 * 2 * 8 * 32

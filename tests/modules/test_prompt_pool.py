@@ -1,0 +1,172 @@
+"""Tests for ppl_rl.modules.prompt_pool."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
+
+from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_WEIGHTS, SKILL_ID
+from ppl_rl.modules.prompt_pool import PrimitivePromptPool, orthogonal_rows, split_prompt
+
+L, LP, D, DQ = 2, 4, 8, 12
+
+
+def make_pool(m: int = 3, **kw) -> PrimitivePromptPool:
+    return PrimitivePromptPool(m, n_layers=L, prompt_length=LP, embed_dim=D, query_dim=DQ, **kw)
+
+
+def flat(plist) -> torch.Tensor:
+    return torch.cat([p.detach().reshape(p.shape[0], -1) for p in plist])
+
+
+def test_alpha_and_prompt_by_hand():
+    pool = PrimitivePromptPool(2, n_layers=1, prompt_length=2, embed_dim=1, query_dim=2)
+    with torch.no_grad():
+        pool.K[0].copy_(torch.tensor([[1.0, 0.0], [1.0, 1.0]]))
+        pool.A[0].copy_(torch.tensor([[2.0, 1.0], [1.0, -1.0]]))
+        pool.P[0].copy_(torch.tensor([[[[1.0], [2.0]]], [[[10.0], [20.0]]]]))
+    q = torch.tensor([[1.0, 2.0]])
+    # q*A_0 = (2, 2): cos with (1, 0) = 2/sqrt(8) = 1/sqrt(2).
+    # q*A_1 = (1, -2): cos with (1, 1) = -1/(sqrt(5)*sqrt(2)).
+    a0, a1 = 1 / math.sqrt(2), -1 / math.sqrt(10)
+    prompt, alpha = pool(q)
+    assert torch.allclose(alpha, torch.tensor([[a0, a1]]), atol=1e-6)
+    expected = torch.tensor([[[[a0 * 1 + a1 * 10], [a0 * 2 + a1 * 20]]]])
+    assert torch.allclose(prompt, expected, atol=1e-5)
+    # No softmax: weights need not be positive nor sum to one.
+    assert alpha.sum().item() != pytest.approx(1.0)
+
+
+def test_shapes_tensordict_and_split():
+    pool = make_pool(3)
+    td = TensorDict({PROMPT_QUERY: torch.randn(4, 5, DQ)}, batch_size=[4, 5])
+    out = TensorDictSequential(pool)(td)
+    assert out[PROMPT].shape == (4, 5, L, LP, D) and out[PROMPT_WEIGHTS].shape == (4, 5, 3)
+    pk, pv = split_prompt(out[PROMPT])
+    assert pk.shape == pv.shape == (4, 5, L, LP // 2, D)
+    assert torch.equal(torch.cat([pk, pv], dim=-2), out[PROMPT])
+    with pytest.raises(ValueError, match="even"):
+        split_prompt(torch.zeros(3, 5, D))
+
+
+def test_bad_inputs():
+    pool = make_pool()
+    with pytest.raises(ValueError, match=rf"prompt_query.*\[\.\.\., {DQ}\]"):
+        pool(torch.randn(2, DQ + 1))
+    with pytest.raises(KeyError, match="prompt_query"):
+        pool(TensorDict({"x": torch.randn(2, DQ)}, batch_size=[2]))
+    with pytest.raises(ValueError, match="unknown mode 'closed'.*open.*scoped"):
+        pool.mode = "closed"
+    with pytest.raises(ValueError, match="even"):
+        PrimitivePromptPool(2, n_layers=1, prompt_length=3, embed_dim=4, query_dim=4)
+    with pytest.raises(ValueError, match="n_components"):
+        PrimitivePromptPool(0, n_layers=1, prompt_length=2, embed_dim=4, query_dim=4)
+    with pytest.raises(ValueError, match="n must be"):
+        pool.expand(0)
+
+
+def test_expand_is_orthogonal_and_seeded():
+    pool = PrimitivePromptPool(4, n_layers=2, prompt_length=4, embed_dim=8, query_dim=16)
+    pool.expand(3)
+    assert pool.chunk_sizes == [4, 3] and pool.num_components == 7
+    for plist in (pool.P, pool.K, pool.A):
+        rows = flat(plist)
+        gram = rows @ rows.T
+        off = gram - torch.diag(torch.diag(gram))
+        assert off.abs().max() < 1e-5 * gram.diag().max()
+    # Per-entry std of the prompts is the requested one.
+    assert flat(pool.P).std().item() == pytest.approx(0.02, rel=0.2)
+    other = PrimitivePromptPool(4, n_layers=2, prompt_length=4, embed_dim=8, query_dim=16)
+    other.expand(3)
+    assert all(torch.equal(a, b) for a, b in zip(pool.parameters(), other.parameters()))
+
+
+def test_orthogonal_rows_warns_when_space_is_full():
+    existing = orthogonal_rows(3, 4)
+    with pytest.warns(UserWarning, match="exceed dimension 4"):
+        rows = orthogonal_rows(2, 4, existing)
+    assert torch.allclose(rows.norm(dim=-1), torch.ones(2), atol=1e-5)
+
+
+def test_gradients_reach_exactly_the_new_chunk():
+    pool = make_pool(3)
+    pool.expand(2)
+    pool.freeze_old()
+    assert pool.num_trainable_parameters() == 2 * (L * LP * D + 2 * DQ)
+    query = torch.randn(5, DQ)
+    prompt, alpha = pool(query)
+    (prompt.square().sum() + alpha.sum()).backward()
+    for plist in (pool.P, pool.K, pool.A):
+        assert plist[0].grad is None
+        assert plist[1].grad is not None and plist[1].grad.abs().sum() > 0
+    trainable = {n for n, p in pool.named_parameters() if p.requires_grad}
+    assert trainable == {"P.1", "K.1", "A.1"}
+    with_grad = {n for n, p in pool.named_parameters() if p.grad is not None}
+    assert with_grad == trainable
+    pool.unfreeze_all()
+    assert pool.num_trainable_parameters() == sum(p.numel() for p in pool.parameters())
+
+
+def test_scoped_mode_reproduces_old_skill_bit_for_bit():
+    pool = make_pool(3)
+    assert pool.register_skill(0) == 3
+    pool.mode = "scoped"
+    assert pool.in_keys == [PROMPT_QUERY, SKILL_ID]
+    query = torch.randn(4, DQ)
+    td = TensorDict({PROMPT_QUERY: query, SKILL_ID: torch.zeros(4, 1, dtype=torch.long)}, batch_size=[4])
+    before = pool(td.clone())
+    pool.expand(2)
+    pool.register_skill(1)
+    with torch.no_grad():  # a trained new stage: its components are anything but zero
+        pool.P[1].normal_()
+        pool.K[1].normal_()
+    after = pool(td.clone())
+    assert torch.equal(after[PROMPT], before[PROMPT])
+    assert torch.equal(after[PROMPT_WEIGHTS][:, :3], before[PROMPT_WEIGHTS])
+    assert torch.count_nonzero(after[PROMPT_WEIGHTS][:, 3:]) == 0
+    # Mixed batch: skill 1 sees all 5 components, skill 0 still its 3.
+    mixed = pool.compute(query, torch.tensor([0, 1, 0, 1]))
+    assert torch.equal(mixed[0][[0, 2]], before[PROMPT][[0, 2]])
+    pool.mode = "open"
+    open_prompt, open_alpha = pool(query)
+    assert torch.equal(mixed[0][[1, 3]], open_prompt[[1, 3]])
+    assert not torch.allclose(open_prompt[0], before[PROMPT][0])  # open mode interferes
+    # Instructions work as skills too; unknown skills are a clear error.
+    pool.register_skill("press the button")
+    pool.mode = "scoped"
+    assert torch.equal(pool.compute(query[:1], ["press the button"])[0], open_prompt[:1])
+    with pytest.raises(KeyError, match="skill 7 is not registered"):
+        pool.compute(query, torch.full((4,), 7))
+    with pytest.raises(KeyError, match="skill_id"):
+        pool(TensorDict({PROMPT_QUERY: query}, batch_size=[4]))
+    # Registering again never widens a skill's scope.
+    assert pool.register_skill(0) == 3
+
+
+def test_state_dict_round_trip_across_expansions():
+    pool = make_pool(3, seed=1)
+    pool.register_skill(0)
+    pool.expand(2)
+    pool.register_skill(1)
+    pool.expand(2)
+    pool.mode = "scoped"
+    state = pool.state_dict()
+    fresh = make_pool(3, seed=1)  # one chunk only: loading must rebuild three
+    fresh.load_state_dict(state)
+    assert fresh.chunk_sizes == [3, 2, 2] and fresh.skills == {0: 3, 1: 5} and fresh.mode == "scoped"
+    assert all(torch.equal(a, b) for a, b in zip(pool.parameters(), fresh.parameters()))
+    query = torch.randn(3, DQ)
+    skills = torch.tensor([0, 1, 1])
+    assert torch.equal(pool.compute(query, skills)[0], fresh.compute(query, skills)[0])
+    # Expanding the reloaded pool draws what the original would have drawn.
+    pool.expand(1)
+    fresh.expand(1)
+    assert torch.equal(pool.P[-1], fresh.P[-1])
+    # And a pool with more chunks than the checkpoint shrinks back to it.
+    small = make_pool(3, seed=1).state_dict()
+    fresh.load_state_dict(small)
+    assert fresh.chunk_sizes == [3] and fresh.skills == {}

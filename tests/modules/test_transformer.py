@@ -1,0 +1,70 @@
+"""PromptDiT: shapes, per-chunk condition cache, prompts, MoE feed-forward."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ppl_rl.modules.moe import MoEFeedForward
+from ppl_rl.modules.transformer import PromptDiT
+
+A, T, TC, D, L = 4, 16, 3, 32, 2
+
+
+def _dit(**kw) -> PromptDiT:
+    return PromptDiT(action_dim=A, horizon=T, n_cond_tokens=TC, embed_dim=D, n_layers=L, n_heads=4, **kw).eval()
+
+
+def _inputs(b: int = 3):
+    return torch.randn(b, T, A), torch.randint(0, 100, (b,)), torch.randn(b, TC, D), torch.randn(b, L, 8, D)
+
+
+@pytest.mark.parametrize("with_prompt", [False, True])
+def test_cache_path_equals_uncached_path(with_prompt):
+    dit = _dit()
+    x, t, cond, prompt = _inputs()
+    prompt = prompt if with_prompt else None
+    ref = dit(x, t, cond, prompt)
+    assert ref.shape == (3, T, A)
+    cache = dit.encode_condition(cond, prompt)
+    assert torch.allclose(dit.denoise(x, t, cache), ref, atol=1e-5)
+    # The same cache serves other steps and samples of the chunk.
+    x2, t2 = torch.randn_like(x), torch.tensor(5)
+    assert torch.allclose(dit.denoise(x2, t2, cache), dit(x2, t2, cond, prompt), atol=1e-5)
+
+
+def test_prompt_changes_output_and_gets_gradient():
+    dit = _dit()
+    x, t, cond, prompt = _inputs()
+    prompt.requires_grad_(True)
+    out = dit(x, t, cond, prompt)
+    assert not torch.allclose(out, dit(x, t, cond), atol=1e-4)
+    assert torch.allclose(dit(x, t, cond, prompt[:, :, :0]), dit(x, t, cond), atol=1e-6)
+    out.square().sum().backward()
+    assert prompt.grad is not None and prompt.grad.abs().sum() > 0
+
+
+def test_bad_shapes_raise():
+    dit = _dit()
+    x, t, cond, prompt = _inputs()
+    with pytest.raises(ValueError, match="cond"):
+        dit(x, t, cond[:, :2], prompt)
+    with pytest.raises(ValueError, match="n_layers"):
+        dit(x, t, cond, prompt[:, :1])
+    with pytest.raises(ValueError, match="noisy action"):
+        dit(x[:, :8], t, cond)
+    with pytest.raises(ValueError, match="cache"):
+        dit.denoise(x[:2], t[:2], dit.encode_condition(cond))
+    with pytest.raises(ValueError, match="ffn"):
+        _dit(ffn="conv")
+
+
+def test_moe_feed_forward_swaps_in_and_reports_balance_loss():
+    dit = _dit(ffn="moe", n_experts=4, moe_top_k=2)
+    assert all(isinstance(layer.ffn, MoEFeedForward) for layer in dit.layers)
+    assert _dit().moe_balance_loss() is None
+    x, t, cond, prompt = _inputs()
+    cache = dit.encode_condition(cond, prompt)
+    assert torch.allclose(dit.denoise(x, t, cache), dit(x, t, cond, prompt), atol=1e-5)
+    balance = dit.moe_balance_loss()
+    assert balance.shape == () and balance >= 1.0 - 1e-5  # 1 is the minimum (uniform load)
