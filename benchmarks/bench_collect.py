@@ -15,21 +15,21 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import tempfile  # noqa: E402
-import time  # noqa: E402
+import tempfile
+import time
 
-import torch  # noqa: E402
-from omegaconf import OmegaConf  # noqa: E402
+import torch
+from omegaconf import OmegaConf
 
-from ppl_rl.data import DemoDataset, collect_demos, flow_of_episode  # noqa: E402
-from ppl_rl.data.collect import rollout_episode  # noqa: E402
-from ppl_rl.keys import IMAGE  # noqa: E402
+from ppl_rl.data import DemoDataset, collect_demos, flow_of_episode
+from ppl_rl.data.collect import rollout_episode
+from ppl_rl.keys import IMAGE
 
 
 def main() -> None:
     cfg = OmegaConf.merge(
-        OmegaConf.create(dict(suite="tabletop", skill="grasp_cube", episodes=5, image_size=64, seed=0,
-                              batch_size=64, n_obs_steps=2, horizon=16, repeats=200, flow_backend="dis")),
+        OmegaConf.create({"suite": "tabletop", "skill": "grasp_cube", "episodes": 5, "image_size": 64, "seed": 0,
+                          "batch_size": 64, "n_obs_steps": 2, "horizon": 16, "repeats": 200, "flow_backend": "dis"}),
         OmegaConf.from_cli(),
     )
     torch.set_num_threads(1)

@@ -16,7 +16,7 @@ from typing import Any, Literal
 from torchrl.record.loggers import Logger
 from torchrl.record.loggers.csv import CSVLogger
 
-__all__ = ["make_logger", "NullLogger", "LOGGER_KINDS", "METRIC_NAMESPACES"]
+__all__ = ["LOGGER_KINDS", "METRIC_NAMESPACES", "NullLogger", "make_logger"]
 
 LOGGER_KINDS = ("wandb", "csv", "none")
 #: Namespaces recipes put their metric names under.
@@ -110,6 +110,7 @@ def make_logger(
         log_dir.mkdir(parents=True, exist_ok=True)
         logger = CSVLogger(exp_name=exp_name, log_dir=str(log_dir))
     else:
+        mode = _resolve_wandb_mode(wandb_mode)  # before the (slow) wandb import
         try:
             import wandb  # noqa: F401  (only to give a clear error before TorchRL's)
         except ImportError as e:
@@ -123,7 +124,7 @@ def make_logger(
             exp_name=exp_name,
             save_dir=str(log_dir),
             project=project,
-            mode=_resolve_wandb_mode(wandb_mode),
+            mode=mode,
             log_env_packages=False,
         )
     if config:

@@ -1,37 +1,42 @@
 """The ``results.json`` of a run: a versioned JSON schema, a builder, atomic I/O, a markdown table.
 
-One file per (method, mode) run. Layout (schema version 1)::
+One file per (method, seed) run; PPL's two inference modes (``scoped``, ``open``) sit side by
+side under ``lifelong``. Layout (schema version 1)::
 
     schema_version   1
     package_version  ppl_rl version that wrote the file
-    created          ISO-8601 UTC time
-    method           e.g. "ppl", "sequential", "er", "lora", "dit_mtl", "moe_mtl"
-    mode             "scoped" | "open" for PPL's two inference modes, else null
+    method           e.g. "ppl", "sequential", "er", "lora", "dit", "moe"
     config           the run's configuration (dict)
     text_encoder     TextEmbedding.describe() (encoder, model id, dim) or null
     suite            skill-suite name
     skills           {"pretrain": [...], "lifelong": [...]} in order
-    eval             {"n_episodes", "seed", "max_steps"}: the evaluation protocol
-    pretrain         {"per_skill": {skill: EvalResult}, "mean"} or null
-    stages           one entry per lifelong stage, in order: {"index" (1-based), "skill",
-                     "wall_time_s", "trainable_params", "checkpoint_success" (success on the
-                     stage's skill of every checkpoint evaluated while learning it),
-                     "eval": {skill: EvalResult} (every skill evaluated after the stage)}
-    success_matrix   {"rows": stage skills, "cols": skills, "matrix": R[i][j] (null = not
-                     evaluated), "checkpoint_success"} or null (no lifelong stage)
-    fwt              {"per_skill", "mean", "variant": "max"}          (see ppl_rl.lifelong.metrics)
-    bwt              {"per_stage", "mean"}                            (paper's definition)
-    nbt, auc         {"per_skill", "mean"}                            (LIBERO's definitions)
-    pretrain_wall_time_s, pretrain_trainable_params   numbers or null
+    eval             {"episodes", "seed", "checkpoints_per_stage"}: the evaluation protocol
+    pretrain         {"per_skill": {skill: EvalResult}, "success": {skill: rate}, "mean"}
+    stages           [stage 0 = pre-training, then one entry per lifelong stage]: {"stage", "name",
+                     "skills", "trainable_parameters", "train_s", and for lifelong stages
+                     "best_segment" (index of the kept checkpoint) and "checkpoints" (EvalResult
+                     of the stage's skill at every checkpoint)}; extra facts allowed
+                     (e.g. "replay_bytes" for ER)
+    structure        method-specific facts (components, adapters), optional
+    wall_time_s      whole run, optional
+    lifelong         {mode: {                       (empty for multi-task baselines)
+                       "fwt": {"per_skill", "mean", "variant"},
+                       "bwt": {"per_stage", "mean"},      paper's definition (null when undefined)
+                       "nbt": {"per_skill", "mean"}, "auc": {"per_skill", "mean", "fwt_variant"},
+                       "success_matrix": SuccessMatrix.to_dict() (lifelong skills x stages),
+                       "full_matrix": {"rows": ["pretrain", "after <skill>", ...],
+                                       "cols": pretrain + lifelong skills, "values"},
+                       "bwt_pretrain": mean over stages and pre-training skills of
+                                       (success after the stage - success after pre-training),
+                       "per_stage": [{skill: EvalResult} per stage]}}
 
 ``EvalResult`` entries are :meth:`ppl_rl.evaluation.EvalResult.to_dict` dicts (success rate,
-Wilson 95% interval, per-episode successes, lengths and seeds, wall time). Undefined metrics (BWT
-with one stage) are ``null``: JSON has no NaN.
+Wilson 95% interval, per-episode successes, lengths and seeds, wall time). Metrics follow
+:mod:`ppl_rl.lifelong.metrics`. Undefined metrics are ``null``: JSON has no NaN.
 """
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import math
 import os
@@ -44,16 +49,20 @@ from ppl_rl.lifelong.metrics import SuccessMatrix
 from ppl_rl.rundir import atomic_write_json
 
 __all__ = [
-    "RESULTS_SCHEMA_VERSION",
+    "MODES",
     "RESULTS_SCHEMA",
+    "RESULTS_SCHEMA_VERSION",
     "build_results",
+    "lifelong_metrics",
+    "load_results",
+    "result_rows",
+    "results_to_markdown",
     "validate_results",
     "write_results",
-    "load_results",
-    "results_to_markdown",
 ]
 
 RESULTS_SCHEMA_VERSION = 1
+MODES = ("scoped", "open")
 
 _num_or_null = {"type": ["number", "null"]}
 _rate = {"type": "number", "minimum": 0, "maximum": 1}
@@ -62,7 +71,16 @@ _str_list = {"type": "array", "items": {"type": "string"}}
 
 _EVAL_RESULT = {
     "type": "object",
-    "required": ["success_rate", "ci_low", "ci_high", "n", "successes", "episode_lengths", "seeds", "wall_time_s"],
+    "required": [
+        "success_rate",
+        "ci_low",
+        "ci_high",
+        "n",
+        "successes",
+        "episode_lengths",
+        "seeds",
+        "wall_time_s",
+    ],
     "properties": {
         "success_rate": _rate,
         "ci_low": _rate,
@@ -75,7 +93,47 @@ _EVAL_RESULT = {
         "videos": _str_list,
     },
 }
-_PER_SKILL_NUM = {"type": "object", "additionalProperties": _num_or_null}
+_SKILL_EVALS = {"type": "object", "additionalProperties": _EVAL_RESULT}
+_PER_NUM = {"type": "object", "additionalProperties": _num_or_null}
+
+
+def _metric(per: str) -> dict[str, Any]:
+    return {"type": "object", "required": [per, "mean"], "properties": {per: _PER_NUM, "mean": _num_or_null}}
+
+
+_LIFELONG_MODE = {
+    "type": "object",
+    "required": ["fwt", "bwt", "nbt", "auc", "success_matrix", "full_matrix", "bwt_pretrain", "per_stage"],
+    "properties": {
+        "fwt": _metric("per_skill"),
+        "bwt": _metric("per_stage"),
+        "nbt": _metric("per_skill"),
+        "auc": _metric("per_skill"),
+        "success_matrix": {
+            "type": "object",
+            "required": ["skills", "matrix"],
+            "properties": {
+                "skills": _str_list,
+                "matrix": {"type": "array", "items": {"type": "array", "items": _rate_or_null}},
+                "checkpoint_success": {
+                    "type": "object",
+                    "additionalProperties": {"type": "array", "items": _rate},
+                },
+            },
+        },
+        "full_matrix": {
+            "type": "object",
+            "required": ["rows", "cols", "values"],
+            "properties": {
+                "rows": _str_list,
+                "cols": _str_list,
+                "values": {"type": "array", "items": {"type": "array", "items": _rate_or_null}},
+            },
+        },
+        "bwt_pretrain": _num_or_null,
+        "per_stage": {"type": "array", "items": _SKILL_EVALS},
+    },
+}
 
 #: JSON Schema (draft 2020-12) of ``results.json``, version :data:`RESULTS_SCHEMA_VERSION`.
 RESULTS_SCHEMA: dict[str, Any] = {
@@ -83,15 +141,22 @@ RESULTS_SCHEMA: dict[str, Any] = {
     "title": "ppl_rl results",
     "type": "object",
     "required": [
-        "schema_version", "package_version", "method", "mode", "config", "text_encoder", "suite",
-        "skills", "eval", "pretrain", "stages", "success_matrix", "fwt", "bwt", "nbt", "auc",
+        "schema_version",
+        "package_version",
+        "method",
+        "config",
+        "text_encoder",
+        "suite",
+        "skills",
+        "eval",
+        "pretrain",
+        "stages",
+        "lifelong",
     ],
     "properties": {
         "schema_version": {"const": RESULTS_SCHEMA_VERSION},
         "package_version": {"type": "string"},
-        "created": {"type": "string"},
         "method": {"type": "string", "minLength": 1},
-        "mode": {"enum": ["scoped", "open", None]},
         "config": {"type": "object"},
         "text_encoder": {"type": ["object", "null"]},
         "suite": {"type": "string"},
@@ -102,77 +167,44 @@ RESULTS_SCHEMA: dict[str, Any] = {
         },
         "eval": {
             "type": "object",
-            "required": ["n_episodes", "seed"],
+            "required": ["episodes", "seed"],
             "properties": {
-                "n_episodes": {"type": "integer", "minimum": 1},
+                "episodes": {"type": "integer", "minimum": 1},
                 "seed": {"type": "integer"},
-                "max_steps": {"type": ["integer", "null"]},
+                "checkpoints_per_stage": {"type": "integer", "minimum": 1},
             },
         },
         "pretrain": {
-            "oneOf": [
-                {"type": "null"},
-                {
-                    "type": "object",
-                    "required": ["per_skill", "mean"],
-                    "properties": {
-                        "per_skill": {"type": "object", "additionalProperties": _EVAL_RESULT},
-                        "mean": _rate,
-                    },
-                },
-            ]
+            "type": "object",
+            "required": ["per_skill", "mean"],
+            "properties": {
+                "per_skill": _SKILL_EVALS,
+                "success": {"type": "object", "additionalProperties": _rate},
+                "mean": _rate,
+            },
         },
-        "pretrain_wall_time_s": _num_or_null,
-        "pretrain_trainable_params": {"type": ["integer", "null"]},
         "stages": {
             "type": "array",
             "items": {
                 "type": "object",
-                "required": ["index", "skill", "eval", "wall_time_s", "trainable_params"],
+                "required": ["stage", "name", "skills", "trainable_parameters", "train_s"],
                 "properties": {
-                    "index": {"type": "integer", "minimum": 1},
-                    "skill": {"type": "string"},
-                    "wall_time_s": _num_or_null,
-                    "trainable_params": {"type": ["integer", "null"], "minimum": 0},
-                    "checkpoint_success": {"type": ["array", "null"], "items": _rate},
-                    "eval": {"type": "object", "additionalProperties": _EVAL_RESULT},
+                    "stage": {"type": "integer", "minimum": 0},
+                    "name": {"type": "string"},
+                    "skills": _str_list,
+                    "trainable_parameters": {"type": "integer", "minimum": 0},
+                    "train_s": {"type": "number", "minimum": 0},
+                    "best_segment": {"type": "integer", "minimum": 0},
+                    "checkpoints": {"type": "array", "items": _EVAL_RESULT},
                 },
             },
         },
-        "success_matrix": {
-            "oneOf": [
-                {"type": "null"},
-                {
-                    "type": "object",
-                    "required": ["rows", "cols", "matrix"],
-                    "properties": {
-                        "rows": _str_list,
-                        "cols": _str_list,
-                        "matrix": {"type": "array", "items": {"type": "array", "items": _rate_or_null}},
-                        "checkpoint_success": {"type": "object"},
-                    },
-                },
-            ]
-        },
-        "fwt": {
-            "type": ["object", "null"],
-            "required": ["per_skill", "mean"],
-            "properties": {"per_skill": _PER_SKILL_NUM, "mean": _num_or_null, "variant": {"enum": ["max", "mean"]}},
-        },
-        "bwt": {
-            "type": ["object", "null"],
-            "required": ["per_stage", "mean"],
-            "properties": {"per_stage": _PER_SKILL_NUM, "mean": _num_or_null},
-        },
-        "nbt": {
-            "type": ["object", "null"],
-            "required": ["per_skill", "mean"],
-            "properties": {"per_skill": _PER_SKILL_NUM, "mean": _num_or_null},
-        },
-        "auc": {
-            "type": ["object", "null"],
-            "required": ["per_skill", "mean"],
-            "properties": {"per_skill": _PER_SKILL_NUM, "mean": _num_or_null},
+        "structure": {"type": "object"},
+        "wall_time_s": {"type": "number", "minimum": 0},
+        "lifelong": {
+            "type": "object",
+            "propertyNames": {"enum": list(MODES)},
+            "additionalProperties": _LIFELONG_MODE,
         },
     },
 }
@@ -194,6 +226,73 @@ def _clean(x: Any) -> Any:
     return x
 
 
+def lifelong_metrics(
+    pretrain_skills: Sequence[str],
+    lifelong_skills: Sequence[str],
+    pretrain_success: Mapping[str, float],
+    fwt_success: Mapping[str, float],
+    stage_evals: Sequence[Mapping[str, Any]],
+    checkpoint_success: Mapping[str, Sequence[float]] | None = None,
+) -> dict[str, Any]:
+    """The ``lifelong[mode]`` entry for one inference mode.
+
+    Args:
+        pretrain_skills: pre-training skills (columns of the full matrix before the lifelong ones).
+        lifelong_skills: lifelong skills learned so far, in order (stage ``i`` learns the ``i``-th).
+        pretrain_success: ``{skill: success after pre-training}``.
+        fwt_success: ``{lifelong skill: success of the kept (best) checkpoint}``, the diagonal.
+        stage_evals: per stage, ``{skill: EvalResult}`` of the earlier skills (pre-training and
+            lifelong) evaluated with the stage's kept model in this mode.
+        checkpoint_success: ``{skill: [success at every checkpoint]}`` (for the FWT variants).
+
+    Returns:
+        ``{fwt, bwt, nbt, auc, success_matrix, full_matrix, bwt_pretrain, per_stage}``.
+    """
+    life = list(lifelong_skills)
+    pre = list(pretrain_skills)
+    n = len(stage_evals)
+    if n == 0 or n > len(life):
+        raise ValueError(f"Need 1..{len(life)} stage evaluations for lifelong skills {life}, got {n}.")
+    life = life[:n]
+    cols = pre + life
+    mat: list[list[float | None]] = [[None] * n for _ in range(n)]
+    full: list[list[float | None]] = [[None] * len(cols) for _ in range(n + 1)]
+    for j, sk in enumerate(pre):
+        full[0][j] = float(pretrain_success[sk])
+    for i, ev in enumerate(stage_evals):
+        if life[i] not in fwt_success:
+            raise ValueError(f"fwt_success lacks stage {i + 1}'s skill '{life[i]}'.")
+        mat[i][i] = float(fwt_success[life[i]])
+        full[i + 1][len(pre) + i] = mat[i][i]
+        for sk, r in ev.items():
+            if sk == life[i]:
+                continue  # the diagonal is the kept checkpoint's success (FWT) by definition
+            if sk not in cols:
+                raise ValueError(f"Stage {i + 1} evaluated unknown skill '{sk}'; known: {cols}.")
+            rate = float(_eval_dict(r)["success_rate"])
+            full[i + 1][cols.index(sk)] = rate
+            if sk in life:
+                mat[i][life.index(sk)] = rate
+    curves = {k: list(v) for k, v in (checkpoint_success or {}).items() if k in life}
+    sm = SuccessMatrix(life, mat, checkpoint_success=curves or None)
+    drops = [
+        full[i + 1][j] - full[0][j] for i in range(n) for j in range(len(pre)) if full[i + 1][j] is not None
+    ]
+    return _clean(
+        {
+            **sm.summary(),
+            "success_matrix": sm.to_dict(),
+            "full_matrix": {
+                "rows": ["pretrain"] + [f"after {sk}" for sk in life],
+                "cols": cols,
+                "values": full,
+            },
+            "bwt_pretrain": float(sum(drops) / len(drops)) if drops else None,
+            "per_stage": [{k: _eval_dict(v) for k, v in ev.items()} for ev in stage_evals],
+        }
+    )
+
+
 def build_results(
     method: str,
     config: Mapping[str, Any],
@@ -201,114 +300,83 @@ def build_results(
     pretrain_skills: Sequence[str],
     lifelong_skills: Sequence[str],
     eval_settings: Mapping[str, Any],
-    pretrain_eval: Mapping[str, Any] | None = None,
-    stage_evals: Sequence[Mapping[str, Any]] = (),
-    stage_wall_times: Sequence[float | None] | None = None,
-    stage_trainable_params: Sequence[int | None] | None = None,
-    checkpoint_success: Mapping[str, Sequence[float]] | None = None,
+    pretrain_eval: Mapping[str, Any],
+    stages: Sequence[Mapping[str, Any]],
+    stage_evals: Sequence[Mapping[str, Mapping[str, Any]]] = (),
     text_encoder: Mapping[str, Any] | None = None,
-    mode: str | None = None,
-    pretrain_wall_time_s: float | None = None,
-    pretrain_trainable_params: int | None = None,
+    structure: Mapping[str, Any] | None = None,
+    wall_time_s: float | None = None,
 ) -> dict[str, Any]:
-    """Assembles a schema-valid results dict, computing the success matrix and all metrics.
+    """Assembles a schema-valid results dict, computing the matrices and metrics of every mode.
 
     Args:
         method: method name.
         config: the run's configuration.
         suite: skill-suite name.
         pretrain_skills: pre-training skill names.
-        lifelong_skills: lifelong skill names, in learning order (stage ``i`` learns the ``i``-th).
-        eval_settings: ``{"n_episodes", "seed", "max_steps"?}``.
-        pretrain_eval: ``{skill: EvalResult}`` after pre-training (``None``: no pre-training).
-        stage_evals: one ``{skill: EvalResult}`` per completed lifelong stage; entry ``i`` must
-            hold every lifelong skill ``j <= i`` (and may hold later ones and pre-training ones).
-        stage_wall_times: training wall time of each stage, in seconds.
-        stage_trainable_params: trainable parameter count of each stage.
-        checkpoint_success: ``{skill: [success of each checkpoint while learning it]}``.
+        lifelong_skills: lifelong skill names, in learning order.
+        eval_settings: ``{"episodes", "seed", "checkpoints_per_stage"?}``.
+        pretrain_eval: ``{skill: EvalResult}`` after pre-training.
+        stages: the ``stages`` entries (stage 0 = pre-training; lifelong stages carry
+            ``best_segment`` and ``checkpoints``, whose best entry gives the FWT).
+        stage_evals: per lifelong stage, ``{mode: {skill: EvalResult}}`` of the earlier skills.
         text_encoder: ``TextEmbedding.describe()``.
-        mode: ``"scoped"``/``"open"`` for PPL, else ``None``.
-        pretrain_wall_time_s: pre-training wall time.
-        pretrain_trainable_params: trainable parameters during pre-training.
+        structure: method-specific facts.
+        wall_time_s: whole run.
 
     Returns:
         The results dict (validated when jsonschema is installed).
-
-    Raises:
-        ValueError: lengths that do not match the stages, unknown skills, missing evaluations.
     """
-    lifelong = list(lifelong_skills)
-    n_stages = len(stage_evals)
-    if n_stages > len(lifelong):
-        raise ValueError(f"{n_stages} stage evaluations for {len(lifelong)} lifelong skills {lifelong}.")
-    for name, seq in (("stage_wall_times", stage_wall_times), ("stage_trainable_params", stage_trainable_params)):
-        if seq is not None and len(seq) != n_stages:
-            raise ValueError(f"{name} has {len(seq)} entries for {n_stages} stages.")
-    if mode not in (None, "scoped", "open"):
-        raise ValueError(f"mode must be 'scoped', 'open' or None, got {mode!r}.")
-
-    stages = []
-    for i, ev in enumerate(stage_evals):
-        skill = lifelong[i]
-        if skill not in ev:
-            raise ValueError(f"Stage {i + 1} ('{skill}') evaluation lacks its own skill; has {sorted(ev)}.")
-        curve = (checkpoint_success or {}).get(skill)
-        stages.append({
-            "index": i + 1,
-            "skill": skill,
-            "wall_time_s": None if stage_wall_times is None else stage_wall_times[i],
-            "trainable_params": None if stage_trainable_params is None else stage_trainable_params[i],
-            "checkpoint_success": None if curve is None else [float(v) for v in curve],
-            "eval": {k: _eval_dict(v) for k, v in ev.items()},
-        })
-
-    matrix_dict = None
-    metrics: dict[str, Any] = {"fwt": None, "bwt": None, "nbt": None, "auc": None}
-    if n_stages:
-        learned = lifelong[:n_stages]
-        rows = [
-            [stage["eval"][s]["success_rate"] if s in stage["eval"] else None for s in learned]
-            for stage in stages
-        ]
-        curves = {k: v for k, v in (checkpoint_success or {}).items() if k in learned}
-        sm = SuccessMatrix(learned, rows, checkpoint_success=curves or None)
-        matrix_dict = {"rows": learned, "cols": learned, **sm.to_dict()}
-        matrix_dict.pop("skills")
-        metrics = sm.summary()
-
-    pretrain = None
-    if pretrain_eval:
-        per = {k: _eval_dict(v) for k, v in pretrain_eval.items()}
-        pretrain = {"per_skill": per, "mean": sum(v["success_rate"] for v in per.values()) / len(per)}
-
-    results = {
+    pre = {k: _eval_dict(v) for k, v in pretrain_eval.items()}
+    if not pre:
+        raise ValueError("pretrain_eval is empty.")
+    pre_success = {k: v["success_rate"] for k, v in pre.items()}
+    stages = [dict(st) for st in stages]
+    life_stages = [st for st in stages if st.get("stage", 0) > 0]
+    if len(life_stages) != len(stage_evals):
+        raise ValueError(f"{len(life_stages)} lifelong stages but {len(stage_evals)} stage evaluations.")
+    out: dict[str, Any] = {
         "schema_version": RESULTS_SCHEMA_VERSION,
         "package_version": __version__,
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "method": method,
-        "mode": mode,
         "config": json.loads(json.dumps(dict(config), default=str)),
         "text_encoder": None if text_encoder is None else dict(text_encoder),
         "suite": suite,
-        "skills": {"pretrain": list(pretrain_skills), "lifelong": lifelong},
-        "eval": {
-            "n_episodes": int(eval_settings["n_episodes"]),
-            "seed": int(eval_settings["seed"]),
-            "max_steps": eval_settings.get("max_steps"),
+        "skills": {"pretrain": list(pretrain_skills), "lifelong": list(lifelong_skills)},
+        "eval": dict(eval_settings),
+        "pretrain": {
+            "per_skill": pre,
+            "success": pre_success,
+            "mean": sum(pre_success.values()) / len(pre_success),
         },
-        "pretrain": pretrain,
-        "pretrain_wall_time_s": pretrain_wall_time_s,
-        "pretrain_trainable_params": pretrain_trainable_params,
-        "stages": stages,
-        "success_matrix": matrix_dict,
-        **metrics,
+        "stages": [_clean(json.loads(json.dumps(st, default=_eval_dict))) for st in stages],
+        "lifelong": {},
     }
-    results = _clean(results)
+    if structure is not None:
+        out["structure"] = dict(structure)
+    if wall_time_s is not None:
+        out["wall_time_s"] = float(wall_time_s)
+    if stage_evals:
+        life = list(lifelong_skills)
+        fwt, curves = {}, {}
+        for k, st in enumerate(out["stages"][1:][: len(stage_evals)]):
+            ck = st.get("checkpoints") or []
+            if not ck or "best_segment" not in st:
+                raise ValueError(f"Lifelong stage {st.get('stage')} lacks 'checkpoints'/'best_segment'.")
+            fwt[life[k]] = ck[st["best_segment"]]["success_rate"]
+            curves[life[k]] = [c["success_rate"] for c in ck]
+        for mode in stage_evals[0]:
+            if mode not in MODES:
+                raise ValueError(f"Unknown mode {mode!r}; valid: {MODES}.")
+            out["lifelong"][mode] = lifelong_metrics(
+                pretrain_skills, life, pre_success, fwt, [ev[mode] for ev in stage_evals], curves
+            )
+    out = _clean(out)
     try:
-        validate_results(results)
+        validate_results(out)
     except ImportError:
-        pass  # validation is a test-time check; writing does not need jsonschema
-    return results
+        pass  # validation is a test-time check; building does not need jsonschema
+    return out
 
 
 def validate_results(results: Mapping[str, Any]) -> None:
@@ -322,7 +390,9 @@ def validate_results(results: Mapping[str, Any]) -> None:
     try:
         import jsonschema
     except ImportError as e:
-        raise ImportError("validate_results needs jsonschema: pip install 'ppl_rl[test]' (or jsonschema)") from e
+        raise ImportError(
+            "validate_results needs jsonschema: pip install 'ppl_rl[test]' (or jsonschema)"
+        ) from e
     version = results.get("schema_version") if isinstance(results, Mapping) else None
     if version != RESULTS_SCHEMA_VERSION:
         raise ValueError(
@@ -378,18 +448,27 @@ def _fmt(x: Any) -> str:
 
 
 def _mean(d: Mapping[str, Any] | None) -> Any:
-    return None if d is None else d.get("mean")
+    return None if not d else d.get("mean")
+
+
+def result_rows(results: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any] | None]]:
+    """``(label, lifelong[mode] or None)`` per row: one row per mode, or one row without stages."""
+    modes = results.get("lifelong") or {}
+    if not modes:
+        return [(results["method"], None)]
+    return [(f"{results['method']} ({m})", modes[m]) for m in modes]
 
 
 def results_to_markdown(results_list: Sequence[Mapping[str, Any]]) -> str:
-    """A markdown table comparing runs: method, pre-training mean, FWT per lifelong skill and mean,
-    BWT, NBT, AUC. Cells a run does not define show ``–``.
+    """A markdown table comparing runs, one row per (method, mode): pre-training mean, FWT per
+    lifelong skill and mean, BWT, NBT, AUC, and the change on pre-training skills. Cells a run
+    does not define show ``–``.
 
     Args:
         results_list: results dicts (e.g. from :func:`load_results`).
 
     Returns:
-        The table, one row per run, columns in the lifelong skills' order of first appearance.
+        The table, columns in the lifelong skills' order of first appearance.
     """
     if not results_list:
         raise ValueError("results_to_markdown needs at least one results dict.")
@@ -398,20 +477,30 @@ def results_to_markdown(results_list: Sequence[Mapping[str, Any]]) -> str:
         for s in r["skills"]["lifelong"]:
             if s not in skills:
                 skills.append(s)
-    header = ["method", "pretrain avg", *[f"FWT {s}" for s in skills], "FWT avg", "BWT", "NBT", "AUC"]
+    header = [
+        "method",
+        "pretrain avg",
+        *[f"FWT {s}" for s in skills],
+        "FWT avg",
+        "BWT",
+        "NBT",
+        "AUC",
+        "BWT pretrain",
+    ]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
     for r in results_list:
-        name = r["method"] + (f" ({r['mode']})" if r.get("mode") else "")
-        fwt = r.get("fwt") or {}
-        per = fwt.get("per_skill", {})
-        cells = [
-            name,
-            _fmt(_mean(r.get("pretrain"))),
-            *[_fmt(per.get(s)) for s in skills],
-            _fmt(fwt.get("mean")),
-            _fmt(_mean(r.get("bwt"))),
-            _fmt(_mean(r.get("nbt"))),
-            _fmt(_mean(r.get("auc"))),
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
+        for label, lr in result_rows(r):
+            lr = lr or {}
+            per = (lr.get("fwt") or {}).get("per_skill", {})
+            cells = [
+                label,
+                _fmt(_mean(r.get("pretrain"))),
+                *[_fmt(per.get(s)) for s in skills],
+                _fmt(_mean(lr.get("fwt"))),
+                _fmt(_mean(lr.get("bwt"))),
+                _fmt(_mean(lr.get("nbt"))),
+                _fmt(_mean(lr.get("auc"))),
+                _fmt(lr.get("bwt_pretrain")),
+            ]
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

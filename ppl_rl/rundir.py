@@ -26,12 +26,12 @@ from typing import Any
 import torch
 
 __all__ = [
-    "RunDir",
-    "ConfigMismatchError",
     "CheckpointError",
+    "ConfigMismatchError",
+    "RunDir",
     "atomic_write_bytes",
-    "atomic_write_text",
     "atomic_write_json",
+    "atomic_write_text",
     "config_diff",
 ]
 
@@ -194,7 +194,8 @@ class RunDir:
                 if diff:
                     raise ConfigMismatchError(
                         f"Run folder {self.path} was created with a different configuration "
-                        f"(key: old -> new):\n  " + "\n  ".join(diff)
+                        f"(key: old -> new):\n  "
+                        + "\n  ".join(diff)
                         + "\nUse another run folder, or overwrite=True to start afresh."
                     )
         self.path.mkdir(parents=True, exist_ok=True)
@@ -215,7 +216,8 @@ class RunDir:
         except json.JSONDecodeError as e:
             raise RuntimeError(f"Progress journal {self.state_file} is not valid JSON: {e}") from e
         if not isinstance(state, dict) or not isinstance(state.get("done"), dict):
-            raise RuntimeError(f"Progress journal {self.state_file} lacks a 'done' mapping.")
+            # A damaged file, not a caller's type mistake: same error as the JSON failure above.
+            raise RuntimeError(f"Progress journal {self.state_file} lacks a 'done' mapping.")  # noqa: TRY004
         return state
 
     def is_done(self, step: str) -> bool:
@@ -315,7 +317,9 @@ class RunDir:
         if not path.exists():
             raise CheckpointError(f"Checkpoint {path} does not exist.")
         if not sidecar.exists():
-            raise CheckpointError(f"Checkpoint {path} has no digest file {sidecar.name}; it may be incomplete.")
+            raise CheckpointError(
+                f"Checkpoint {path} has no digest file {sidecar.name}; it may be incomplete."
+            )
         accepted = _read_digests(sidecar)
         actual = _sha256_file(path)
         if actual not in accepted:

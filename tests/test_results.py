@@ -28,27 +28,53 @@ def er(rate: float, n: int = 10) -> EvalResult:
     return EvalResult(k / n, lo, hi, n, [True] * k + [False] * (n - k), [5] * n, list(range(n)), 0.5)
 
 
-def make(method="ppl", mode="scoped", n_stages=3):
-    # Stage evals reproduce the hand-made matrix of tests/lifelong/test_metrics.py:
-    #   R = [[0.8, -, -], [0.6, 0.9, 0.1], [0.4, 0.5, 0.7]]
-    stage_evals = [
-        {"a": er(0.8), "p1": er(1.0)},
-        {"a": er(0.6), "b": er(0.9), "c": er(0.1)},
-        {"a": er(0.4), "b": er(0.5), "c": er(0.7)},
-    ][:n_stages]
+def make(method="ppl", modes=("scoped", "open"), n_stages=3):
+    # FWT (best checkpoint) a=0.8, b=0.9, c=0.7; off-diagonal evaluations in "open" reproduce the
+    # hand-made matrix of tests/lifelong/test_metrics.py:
+    #   R = [[0.8, -, -], [0.6, 0.9, -], [0.4, 0.5, 0.7]]
+    # and "scoped" forgets nothing (R[i][j] = F_j).
+    stages = [
+        {"stage": 0, "name": "pretrain", "skills": ["p1", "p2"], "trainable_parameters": 1000, "train_s": 5.0}
+    ]
+    curves = {"a": [0.2, 0.8, 0.5], "b": [0.9, 0.9], "c": [0.1, 0.7]}
+    best = {"a": 1, "b": 0, "c": 1}
+    for k, sk in enumerate(["a", "b", "c"][:n_stages], start=1):
+        stages.append(
+            {
+                "stage": k,
+                "name": f"stage{k}",
+                "skills": [sk],
+                "trainable_parameters": 640,
+                "train_s": 1.0,
+                "best_segment": best[sk],
+                "checkpoints": [er(v) for v in curves[sk]],
+            }
+        )
+    open_evals = [
+        {"p1": er(1.0), "p2": er(0.5)},
+        {"p1": er(0.9), "p2": er(0.5), "a": er(0.6)},
+        {"p1": er(0.8), "p2": er(0.3), "a": er(0.4), "b": er(0.5)},
+    ]
+    scoped_evals = [
+        {"p1": er(1.0), "p2": er(0.5)},
+        {"p1": er(1.0), "p2": er(0.5), "a": er(0.8)},
+        {"p1": er(1.0), "p2": er(0.5), "a": er(0.8), "b": er(0.9)},
+    ]
+    all_modes = {"open": open_evals, "scoped": scoped_evals}
+    stage_evals = [{m: all_modes[m][k] for m in modes} for k in range(n_stages)] if modes else []
     return build_results(
         method=method,
         config={"seed": 0, "lr": 1e-3},
         suite="tabletop",
         pretrain_skills=["p1", "p2"],
         lifelong_skills=["a", "b", "c"],
-        eval_settings={"n_episodes": 10, "seed": 0, "max_steps": None},
+        eval_settings={"episodes": 10, "seed": 0, "checkpoints_per_stage": 2},
         pretrain_eval={"p1": er(1.0), "p2": er(0.5)},
+        stages=stages if modes else stages[:1],
         stage_evals=stage_evals,
-        stage_wall_times=[1.0, 2.0, 3.0][:n_stages],
-        stage_trainable_params=[640, 640, 640][:n_stages],
         text_encoder={"encoder": "tiny-clip", "dim": 32},
-        mode=mode,
+        structure={"components": 35},
+        wall_time_s=12.0,
     )
 
 
@@ -59,52 +85,87 @@ def test_schema_is_valid_json_schema():
 def test_build_computes_matrix_and_metrics():
     r = make()
     assert r["schema_version"] == RESULTS_SCHEMA_VERSION
-    assert r["success_matrix"]["rows"] == ["a", "b", "c"]
-    assert r["success_matrix"]["matrix"] == [[0.8, None, None], [0.6, 0.9, 0.1], [0.4, 0.5, 0.7]]
+    op = r["lifelong"]["open"]
+    assert op["success_matrix"]["skills"] == ["a", "b", "c"]
+    assert op["success_matrix"]["matrix"] == [[0.8, None, None], [0.6, 0.9, None], [0.4, 0.5, 0.7]]
     # Values worked out in tests/lifelong/test_metrics.py.
-    assert r["fwt"]["mean"] == pytest.approx(0.8)
-    assert r["bwt"]["per_stage"] == pytest.approx({"b": -0.2, "c": -0.4})
-    assert r["bwt"]["mean"] == pytest.approx(-0.3)
-    assert r["nbt"]["mean"] == pytest.approx(0.35)
-    assert r["nbt"]["per_skill"]["c"] is None  # undefined -> null, not NaN
-    assert r["auc"]["mean"] == pytest.approx(2 / 3)
+    assert op["fwt"]["mean"] == pytest.approx(0.8)
+    assert op["bwt"]["per_stage"] == pytest.approx({"b": -0.2, "c": -0.4})
+    assert op["bwt"]["mean"] == pytest.approx(-0.3)
+    assert op["nbt"]["mean"] == pytest.approx(0.35)
+    assert op["nbt"]["per_skill"]["c"] is None  # undefined -> null, not NaN
+    assert op["auc"]["mean"] == pytest.approx(2 / 3)
+    # Pre-training skills: p1 1.0 -> 1.0, 0.9, 0.8 (diffs 0, -0.1, -0.2); p2 0.5 -> 0.5, 0.5, 0.3
+    # (0, 0, -0.2): mean = -0.5 / 6
+    assert op["bwt_pretrain"] == pytest.approx(-0.5 / 6)
+    assert op["full_matrix"]["rows"] == ["pretrain", "after a", "after b", "after c"]
+    assert op["full_matrix"]["cols"] == ["p1", "p2", "a", "b", "c"]
+    assert op["full_matrix"]["values"][2] == [0.9, 0.5, 0.6, 0.9, None]
+    sc = r["lifelong"]["scoped"]
+    assert sc["bwt"]["mean"] == 0.0 and sc["nbt"]["mean"] == 0.0 and sc["bwt_pretrain"] == 0.0
     assert r["pretrain"]["mean"] == pytest.approx(0.75)
-    assert r["stages"][0]["eval"]["p1"]["success_rate"] == 1.0
-    assert r["stages"][2]["trainable_params"] == 640
+    assert r["stages"][1]["checkpoints"][1]["success_rate"] == 0.8
     validate_results(r)
     json.dumps(r, allow_nan=False)
 
 
 def test_single_stage_and_no_stage():
-    one = make(n_stages=1)
-    assert one["bwt"]["mean"] is None and one["fwt"]["mean"] == pytest.approx(0.8)
+    one = make(n_stages=1, modes=("open",))
+    assert one["lifelong"]["open"]["bwt"]["mean"] is None
+    assert one["lifelong"]["open"]["fwt"]["mean"] == pytest.approx(0.8)
     validate_results(one)
-    mtl = make(method="dit_mtl", mode=None, n_stages=0)
-    assert mtl["success_matrix"] is None and mtl["fwt"] is None
+    mtl = make(method="dit", modes=())
+    assert mtl["lifelong"] == {}
     validate_results(mtl)
 
 
 def test_build_rejects_bad_input():
-    with pytest.raises(ValueError, match="lacks its own skill"):
-        build_results("x", {}, "s", [], ["a"], {"n_episodes": 1, "seed": 0}, stage_evals=[{"b": er(1.0)}])
-    with pytest.raises(ValueError, match=r"stage 2 'b', skill 'a'"):
-        build_results("x", {}, "s", [], ["a", "b"], {"n_episodes": 1, "seed": 0},
-                      stage_evals=[{"a": er(1.0)}, {"b": er(1.0)}])
-    with pytest.raises(ValueError, match="mode"):
-        build_results("x", {}, "s", [], [], {"n_episodes": 1, "seed": 0}, mode="closed")
-    with pytest.raises(ValueError, match="stage_wall_times"):
-        build_results("x", {}, "s", [], ["a"], {"n_episodes": 1, "seed": 0},
-                      stage_evals=[{"a": er(1.0)}], stage_wall_times=[1.0, 2.0])
+    base = {
+        "method": "x",
+        "config": {},
+        "suite": "s",
+        "pretrain_skills": ["p"],
+        "lifelong_skills": ["a"],
+        "eval_settings": {"episodes": 1, "seed": 0},
+        "pretrain_eval": {"p": er(1.0)},
+    }
+    st0 = {"stage": 0, "name": "pretrain", "skills": ["p"], "trainable_parameters": 1, "train_s": 0.0}
+    st1 = {
+        "stage": 1,
+        "name": "stage1",
+        "skills": ["a"],
+        "trainable_parameters": 1,
+        "train_s": 0.0,
+        "best_segment": 0,
+        "checkpoints": [er(1.0)],
+    }
+    with pytest.raises(ValueError, match="1 lifelong stages but 0"):
+        build_results(**base, stages=[st0, st1])
+    with pytest.raises(ValueError, match="Unknown mode 'closed'"):
+        build_results(**base, stages=[st0, st1], stage_evals=[{"closed": {"p": er(1.0)}}])
+    with pytest.raises(ValueError, match="unknown skill 'z'"):
+        build_results(**base, stages=[st0, st1], stage_evals=[{"open": {"z": er(1.0)}}])
+    with pytest.raises(ValueError, match="lacks 'checkpoints'"):
+        build_results(
+            **base, stages=[st0, {**st1, "checkpoints": []}], stage_evals=[{"open": {"p": er(1.0)}}]
+        )
 
 
 @pytest.mark.parametrize(
     "mutate, where",
     [
         (lambda r: r.__setitem__("schema_version", 2), "schema_version"),
-        (lambda r: r["stages"][1]["eval"]["a"].__setitem__("success_rate", 1.5), "stages/1/eval/a/success_rate"),
+        (
+            lambda r: r["lifelong"]["open"]["per_stage"][1]["a"].__setitem__("success_rate", 1.5),
+            "lifelong/open/per_stage/1/a/success_rate",
+        ),
         (lambda r: r.pop("method"), "'method' is a required property"),
-        (lambda r: r.__setitem__("mode", "closed"), "mode"),
-        (lambda r: r["success_matrix"]["matrix"][0].__setitem__(0, "x"), "success_matrix"),
+        (lambda r: r["lifelong"].__setitem__("closed", r["lifelong"]["open"]), "closed"),
+        (
+            lambda r: r["lifelong"]["open"]["success_matrix"]["matrix"][0].__setitem__(0, "x"),
+            "success_matrix",
+        ),
+        (lambda r: r["stages"][1].pop("train_s"), "stages/1"),
     ],
 )
 def test_validation_errors_name_the_entry(mutate, where):
@@ -132,18 +193,21 @@ def test_write_is_atomic_refuses_overwrite_and_round_trips(tmp_path, monkeypatch
 
 def test_load_rejects_invalid_file(tmp_path):
     bad = make()
-    bad["eval"]["n_episodes"] = 0
+    bad["eval"]["episodes"] = 0
     (tmp_path / "r.json").write_text(json.dumps(bad))
-    with pytest.raises(ValueError, match=r"r\.json.*eval/n_episodes"):
+    with pytest.raises(ValueError, match=r"(?s)r\.json.*eval/episodes"):
         load_results(tmp_path / "r.json")
-    assert load_results(tmp_path / "r.json", validate=False)["eval"]["n_episodes"] == 0
+    assert load_results(tmp_path / "r.json", validate=False)["eval"]["episodes"] == 0
 
 
 def test_markdown_table():
-    md = results_to_markdown([make(), make(method="dit_mtl", mode=None, n_stages=0)])
+    md = results_to_markdown([make(), make(method="dit", modes=())])
     lines = md.strip().splitlines()
-    assert lines[0] == "| method | pretrain avg | FWT a | FWT b | FWT c | FWT avg | BWT | NBT | AUC |"
-    assert lines[2] == "| ppl (scoped) | 0.75 | 0.80 | 0.90 | 0.70 | 0.80 | -0.30 | 0.35 | 0.67 |"
-    assert lines[3] == "| dit_mtl | 0.75 | – | – | – | – | – | – | – |"
+    assert lines[0] == (
+        "| method | pretrain avg | FWT a | FWT b | FWT c | FWT avg | BWT | NBT | AUC | BWT pretrain |"
+    )
+    assert lines[2] == "| ppl (scoped) | 0.75 | 0.80 | 0.90 | 0.70 | 0.80 | 0.00 | 0.00 | 0.80 | 0.00 |"
+    assert lines[3] == "| ppl (open) | 0.75 | 0.80 | 0.90 | 0.70 | 0.80 | -0.30 | 0.35 | 0.67 | -0.08 |"
+    assert lines[4] == "| dit | 0.75 | – | – | – | – | – | – | – | – |"
     with pytest.raises(ValueError):
         results_to_markdown([])

@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-from ppl_rl.data.collect import CollectionSummary, collect_demos, episode_seeds, flow_of_episode, resolve_skills
+from ppl_rl.data.collect import (
+    CollectionSummary,
+    collect_demos,
+    episode_seeds,
+    flow_of_episode,
+    resolve_skills,
+)
 from ppl_rl.data.dataset import (
     DemoDataset,
     MultiSkillDataset,

@@ -28,8 +28,9 @@ run draws the same batches as an uninterrupted one.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -60,6 +61,10 @@ def _plain(t: torch.Tensor) -> torch.Tensor:
     # A MemoryMappedTensor is a Tensor subclass; indexing it keeps the subclass, which costs
     # dispatch time in every batch. Plain copies for the small columns.
     return torch.Tensor(t).clone() if type(t) is not torch.Tensor else t.clone()
+
+
+def _view(t: torch.Tensor) -> torch.Tensor:
+    return t.as_subclass(torch.Tensor) if type(t) is not torch.Tensor else t
 
 
 def _episode_bounds(episode_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -186,6 +191,10 @@ class DemoDataset:
         self._skill_id = _plain(data.get(SKILL_ID))
         self._step = _plain(data.get(STEP))
         self._episode = _plain(data.get(EPISODE))
+        # Plain-Tensor views (no copy) of the large memory-mapped columns: indexing the
+        # MemoryMappedTensor subclass goes through its Python __getitem__ on every batch.
+        self._flow = _view(data.get(FLOW))
+        self._image = _view(data.get(IMAGE))
         starts, lengths = _episode_bounds(self._episode)
         self.episode_starts, self.episode_lengths = starts, lengths
         self._stats: dict | None = None
@@ -233,7 +242,7 @@ class DemoDataset:
 
     @property
     def image_size(self) -> int:
-        return int(self.data.get(IMAGE).shape[-1])
+        return int(self._image.shape[-1])
 
     def __len__(self) -> int:
         # One window per stored step (every step can be the last observation step).
@@ -268,16 +277,15 @@ class DemoDataset:
         act_idx = src[:, n - 1:]
         action = self._action[act_idx]
         is_pad = pad_after[:, n - 1:]
-        if is_pad.any():
-            if self.pad_action == "hold":
-                hold = torch.zeros_like(action)
-                hold[..., -1] = action[..., -1]
-                action = torch.where(is_pad.unsqueeze(-1), hold, action)
-            # "repeat": the clamped pointers already repeat the last action.
+        # "repeat" needs nothing: the clamped pointers already repeat the last action.
+        if self.pad_action == "hold" and is_pad.any():
+            hold = torch.zeros_like(action)
+            hold[..., -1] = action[..., -1]
+            action = torch.where(is_pad.unsqueeze(-1), hold, action)
         out = {
             STATE_HISTORY: self._state[obs_idx],
             STATE: self._state[last],
-            FLOW: torch.as_tensor(self.data.get(FLOW)[last]).float(),
+            FLOW: self._flow[last].float(),
             ACTION: action,
             ACTION_IS_PAD: is_pad,
             SKILL_ID: self._skill_id[last],
@@ -285,11 +293,11 @@ class DemoDataset:
             STEP: self._step[last],
         }
         if self.with_image:
-            h, w = self.data.get(IMAGE).shape[-2:]
-            out[IMAGE] = torch.as_tensor(self.data.get(IMAGE)[obs_idx.reshape(-1)]).reshape(b, n, 3, h, w)
+            out[IMAGE] = self._image[obs_idx]
         if self.text_embedding is not None:
             out[TEXT_EMBEDDING] = self.text_embedding.expand(b, -1)
-        return TensorDict(out, batch_size=[b]).to(self.device)
+        td = TensorDict(out, batch_size=[b])
+        return td if self.device.type == "cpu" else td.to(self.device)
 
     def state_dict(self) -> dict[str, Any]:
         """Sampling state (the generator's), to resume a run with the same batches."""

@@ -181,7 +181,7 @@ class DemoWriter:
             raise ValueError(f"DemoWriter: {IMAGE} must be uint8 [T, 3, H, W], got {img.dtype} {tuple(img.shape)}")
         if flow.ndim != 4 or flow.shape[1] != 2 or flow.shape[2:] != img.shape[2:]:
             raise ValueError(f"DemoWriter: {FLOW} must be [T, 2, H, W] matching the image, got {tuple(flow.shape)}")
-        if SKILL_ID in episode.keys():
+        if SKILL_ID in episode:
             sid = episode.get(SKILL_ID).reshape(t).to(torch.int64)
         elif skill_id is not None:
             sid = torch.full((t,), int(skill_id), dtype=torch.int64)
@@ -263,7 +263,7 @@ class DemoWriter:
             shutil.rmtree(self._tmp, ignore_errors=True)
         self._done = True
 
-    def __enter__(self) -> DemoWriter:
+    def __enter__(self) -> DemoWriter:  # noqa: PYI034
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

@@ -52,12 +52,15 @@ BUTTON_TRAVEL = 0.014
 FINGER_MAX = 0.05
 WORKSPACE_LOW = (-0.28, -0.40, 0.012)
 WORKSPACE_HIGH = (0.45, 0.40, 0.35)
-GRIPPER_HOME = (-0.12, 0.0, 0.22)
+GRIPPER_HOME = (-0.17, 0.0, 0.2)
 
 _SCENE_XML = """
 <mujoco model="ppl_tabletop">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{timestep}" cone="elliptic" impratio="5" integrator="implicitfast"/>
+  <option timestep="{timestep}" cone="elliptic" impratio="5" integrator="implicitfast">
+    <!-- Resting objects sleep (their islands are skipped) until a contact wakes them. -->
+    <flag sleep="enable"/>
+  </option>
   <visual>
     <!-- No shadow map and no multisampling: software rendering is about 100x faster. -->
     <quality shadowsize="0" offsamples="0" numslices="12" numstacks="4" numquads="1"/>
@@ -86,9 +89,11 @@ _SCENE_XML = """
            diffuse="0.8 0.8 0.8" specular="0.1 0.1 0.1" castshadow="false"/>
     <light name="fill" pos="0.4 -0.4 1.0" dir="-0.4 0.4 -1" directional="true"
            diffuse="0.3 0.3 0.3" specular="0 0 0" castshadow="false"/>
-    <camera name="agentview" pos="-0.42 0 0.58" xyaxes="0 -1 0 0.74 0 0.67" fovy="52"/>
+    <camera name="agentview" pos="-0.46 0 0.62" xyaxes="0 -1 0 0.72 0 0.69" fovy="55"/>
     <geom name="table" class="static" type="box" pos="0.25 0 -0.02" size="0.8 0.9 0.02"
           rgba="0.55 0.5 0.45 1"/>
+    <geom name="backdrop" class="visual" type="box" pos="1.0 0 0.3" size="0.02 1.5 0.6"
+          rgba="0.6 0.62 0.65 1"/>
 
     <!-- Gripper: TCP is the body origin, between the fingertips' centres. -->
     <body name="gripper" pos="{home}" gravcomp="1">
@@ -97,7 +102,7 @@ _SCENE_XML = """
       <joint name="grip_z" type="slide" axis="0 0 1" damping="60" range="{rz}"/>
       <geom name="palm" type="box" pos="0 0 0.075" size="0.02 0.065 0.012" rgba="0.2 0.2 0.22 1"
             mass="0.4"/>
-      <geom name="wrist" class="visual" type="cylinder" pos="0 0 0.13" size="0.015 0.045"
+      <geom name="wrist" class="visual" type="cylinder" pos="0 0 0.105" size="0.013 0.02"
             rgba="0.3 0.3 0.32 1"/>
       <site name="tcp" pos="0 0 0" size="0.004" rgba="1 0 0 0"/>
       <body name="finger_left" pos="0 0 0" gravcomp="1">

@@ -79,7 +79,9 @@ class TabletopSim:
         self._target = self._home.copy()
         self._light_key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_LIGHT, "key")
         self._light_fill = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_LIGHT, "fill")
-        self._state = np.zeros(STATE_DIM, dtype=np.float32)
+        qadr = np.array([self._obj_qadr[n] for n in scene.OBJECTS])
+        self._obj_pos_idx = qadr[:, None] + np.arange(3)
+        self._obj_quat_idx = qadr[:, None] + np.arange(3, 7)
 
     # --- reading ------------------------------------------------------------------------
     def tcp(self) -> np.ndarray:
@@ -144,21 +146,22 @@ class TabletopSim:
 
     def state(self) -> np.ndarray:
         """The suite's state vector, float32 ``[STATE_DIM]`` (a fresh array)."""
-        s = self._state
         q = self.data.qpos
+        s = np.empty(STATE_DIM, dtype=np.float32)
         s[0:3] = self._home + q[self._grip_qadr]
         s[3] = q[self._finger_qadr].sum()
-        i = 4
-        for n in scene.OBJECTS:
-            a = self._obj_qadr[n]
-            s[i : i + 3] = q[a : a + 3]
-            yaw = yaw_of_quat(q[a + 3 : a + 7])
-            s[i + 3] = math.sin(yaw)
-            s[i + 4] = math.cos(yaw)
-            i += 5
-        s[i] = q[self._drawer_qadr]
-        s[i + 1] = q[self._button_qadr]
-        return s.copy()
+        slots = s[4 : 4 + 5 * len(scene.OBJECTS)].reshape(len(scene.OBJECTS), 5)
+        slots[:, 0:3] = q[self._obj_pos_idx]
+        w, x, y, z = q[self._obj_quat_idx].T
+        # sin/cos of the yaw straight from the quaternion: yaw = atan2(a, b).
+        a = 2.0 * (w * z + x * y)
+        b = 1.0 - 2.0 * (y * y + z * z)
+        n = np.sqrt(a * a + b * b) + 1e-12
+        slots[:, 3] = a / n
+        slots[:, 4] = b / n
+        s[-2] = q[self._drawer_qadr]
+        s[-1] = q[self._button_qadr]
+        return s
 
     # --- writing ------------------------------------------------------------------------
     def reset_pose(self, rng: np.random.Generator) -> None:

@@ -22,7 +22,7 @@ OPEN, CLOSE = -1.0, 1.0
 
 #: Randomisation region of every object: (x_low, x_high), (y_low, y_high), (yaw_low, yaw_high).
 OBJECT_REGIONS: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]] = {
-    "cube": ((-0.12, -0.03), (-0.06, 0.03), (-0.5, 0.5)),
+    "cube": ((-0.12, -0.03), (-0.06, 0.02), (-0.5, 0.5)),
     # The mug's handle (local +x) points towards the camera, away from the drawer.
     "mug": ((-0.12, -0.05), (0.10, 0.18), (math.pi - 0.5, math.pi + 0.5)),
     "banana": ((-0.16, -0.08), (-0.26, -0.17), (-0.3, 0.3)),
@@ -166,8 +166,14 @@ def _mug_in_drawer(sim: TabletopSim, info: dict) -> bool:
 
 
 # --- expert plans ----------------------------------------------------------------------------
+#: Pre-grasp gripper command per object: small objects are approached half open, so that the
+#: fingers stay clear of neighbouring objects; the mug needs the full opening.
+PRE_GRASP_OPEN = {"cube": (-0.5, -0.3), "banana": (-0.5, -0.3), "mug": (-1.0, -1.0)}
+
+
 def _grasp_phases(obj: str, rng: np.random.Generator, grasp_dz: float = 0.0) -> list[Phase]:
     """Reach above ``obj``, descend, close the fingers."""
+    pre = float(rng.uniform(*PRE_GRASP_OPEN[obj]))
     jx, jy = rng.uniform(-0.004, 0.004, size=2)
     above = rng.uniform(0.07, 0.1)
     dz = grasp_dz + rng.uniform(-0.003, 0.003)
@@ -181,8 +187,8 @@ def _grasp_phases(obj: str, rng: np.random.Generator, grasp_dz: float = 0.0) -> 
         return np.array([p[0] + jx, p[1] + jy, max(p[2] + dz, scene.WORKSPACE_LOW[2])])
 
     return [
-        Phase("reach", over, OPEN, tol=0.012, max_steps=40),
-        Phase("reach", at, OPEN, tol=0.005, max_steps=25, speed=0.6),
+        Phase("reach", over, pre, tol=0.012, max_steps=40),
+        Phase("reach", at, pre, tol=0.005, max_steps=25, speed=0.6),
         Phase("grasp", None, CLOSE, tol=1.0, wait=6, max_steps=6),
     ]
 
@@ -373,7 +379,7 @@ def tabletop_skills() -> list[SkillSpec]:
         SkillSpec("close_drawer", "close the drawer", 90, "lifelong", ("reach", "push"),
                   init_fn=_init_drawer_open(0.08, 0.15), success_fn=_drawer_at_most(0.01),
                   plan_fn=_plan_close_drawer),
-        SkillSpec("press_button", "press the button", 60, "lifelong", ("reach", "press"),
+        SkillSpec("press_button", "press the button", 80, "lifelong", ("reach", "press"),
                   init_fn=_init_default, success_fn=_button_pressed, plan_fn=_plan_press_button),
         SkillSpec("put_mug_in_drawer", "put the mug in the drawer", 150, "lifelong",
                   ("reach", "grasp", "lift", "move", "place"), init_fn=_init_drawer_open(0.13, 0.15),

@@ -10,7 +10,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from tensordict import TensorDict, TensorDictBase  # noqa: E402
+from tensordict import NonTensorData, TensorDict, TensorDictBase  # noqa: E402
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded  # noqa: E402
 from torchrl.envs import EnvBase  # noqa: E402
 
@@ -20,6 +20,7 @@ from ppl_rl.envs.sim import STATE_DIM, TabletopSim  # noqa: E402
 from ppl_rl.envs.skills import SkillSpec  # noqa: E402
 
 ACTION_DIM = 4
+_EMPTY = torch.Size([])
 
 
 class TabletopEnv(EnvBase):
@@ -149,12 +150,10 @@ class TabletopEnv(EnvBase):
         self.episode_index += 1
         self.step_count = 0
         self.episode_info = self.skill.init_fn(self.sim, self._rng)
-        flag = torch.zeros(1, dtype=torch.bool, device=self.device)
-        out = self._observe(success=bool(self.skill.success_fn(self.sim, self.episode_info)))
-        out.set(keys.DONE, flag.clone())
-        out.set(keys.TERMINATED, flag.clone())
-        out.set(keys.TRUNCATED, flag)
-        return out
+        success = bool(self.skill.success_fn(self.sim, self.episode_info))
+        flags = torch.tensor([[success], [False], [False], [False]], device=self.device).unbind(0)
+        return self._observe(flags[0], {keys.DONE: flags[1], keys.TERMINATED: flags[2],
+                                        keys.TRUNCATED: flags[3]})
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(keys.ACTION)
@@ -168,35 +167,44 @@ class TabletopEnv(EnvBase):
                 if isinstance(action, torch.Tensor) else type(action).__name__
             )
             raise ValueError(
-                f"{type(self).__name__} expects {keys.ACTION!r} as {self.action_spec} "
-                f"(float32 of shape ({ACTION_DIM},), in [-1, 1]); got {got}."
+                f"{type(self).__name__} expects {keys.ACTION!r} as Bounded(low=-1, high=1, "
+                f"shape=({ACTION_DIM},), dtype=torch.float32); got {got}."
             )
         self.sim.apply_action(action.detach().cpu().numpy())
         self.step_count += 1
         success = bool(self.skill.success_fn(self.sim, self.episode_info))
         truncated = self.step_count >= self.skill.horizon and not success
-        out = self._observe(success=success)
-        out.set(keys.REWARD, torch.tensor([float(success)], dtype=torch.float32, device=self.device))
-        out.set(keys.TERMINATED, torch.tensor([success], device=self.device))
-        out.set(keys.TRUNCATED, torch.tensor([truncated], device=self.device))
-        out.set(keys.DONE, torch.tensor([success or truncated], device=self.device))
-        return out
+        # One allocation for all per-step flags (small-tensor creation dominates the step cost).
+        flags = torch.tensor(
+            [[success], [success], [truncated], [success or truncated]], device=self.device
+        ).unbind(0)
+        reward = flags[0].to(torch.float32)
+        return self._observe(flags[0], {keys.REWARD: reward, keys.TERMINATED: flags[1],
+                                        keys.TRUNCATED: flags[2], keys.DONE: flags[3]})
 
     # --- observations -------------------------------------------------------------------
-    def _observe(self, success: bool) -> TensorDict:
-        obs = {"state": torch.from_numpy(self.sim.state()).to(self.device)}
+    def _observe(self, success: torch.Tensor, extra: dict[str, torch.Tensor]) -> TensorDict:
+        state = torch.from_numpy(self.sim.state())
+        if self.device.type != "cpu":
+            state = state.to(self.device)
+        obs = {"state": state}
         if self.render:
-            obs["image"] = {"agentview": self._render_image()}
-        out = TensorDict(
+            # ``_new_unsafe`` skips the checks of TensorDict's constructor: the content is built
+            # here and known to be consistent, and the checks cost as much as the physics.
+            obs["image"] = TensorDict._new_unsafe({"agentview": self._render_image()}, batch_size=_EMPTY,
+                                                  device=self.device)
+        out = TensorDict._new_unsafe(
             {
-                keys.OBSERVATION: obs,
+                keys.OBSERVATION: TensorDict._new_unsafe(obs, batch_size=_EMPTY, device=self.device),
                 keys.SKILL_ID: self._skill_id.clone(),
-                keys.SUCCESS: torch.tensor([success], device=self.device),
+                keys.SUCCESS: success,
+                keys.INSTRUCTION: NonTensorData(self.skill.instruction, batch_size=_EMPTY,
+                                                device=self.device),
+                **extra,
             },
-            batch_size=[],
+            batch_size=_EMPTY,
             device=self.device,
         )
-        out.set_non_tensor(keys.INSTRUCTION, self.skill.instruction)
         return out
 
     def _render_image(self) -> torch.Tensor:
@@ -204,7 +212,8 @@ class TabletopEnv(EnvBase):
             self.sim.set_lights(self.lighting(self.step_count))
         self._renderer.update_scene(self.sim.data, camera=self._camera)
         self._renderer.render(out=self._frame)
-        return torch.from_numpy(self._frame.transpose(2, 0, 1).copy()).to(self.device)
+        img = torch.from_numpy(self._frame.transpose(2, 0, 1).copy())
+        return img if self.device.type == "cpu" else img.to(self.device)
 
     def render_frame(self, size: int | None = None) -> np.ndarray:
         """Renders the current scene as an ``[H, W, 3]`` uint8 array (e.g. for figures).

@@ -1,7 +1,7 @@
 """Collector-driven evaluation over a fixed, seeded set of initial states.
 
 Episode ``e`` of skill ``j`` always starts from the initial state drawn by the env after
-``env.set_seed(episode_seed(seed, j, e))``, whatever the policy, the method or the order of
+``env.set_seed(episode_seeds(seed, j, n)[e])``, whatever the policy, the method or the order of
 evaluation, so every entry of a success matrix is measured on the same initial states.
 
 How it runs: one :class:`torchrl.collectors.Collector` over the env wrapped with
@@ -15,7 +15,9 @@ not through the order of resets. One collector for all episodes avoids rebuildin
 
 from __future__ import annotations
 
+import collections
 import hashlib
+import itertools
 import math
 import os
 import time
@@ -37,15 +39,18 @@ from ppl_rl import keys
 from ppl_rl.evaluation.video import write_video
 
 __all__ = [
-    "EvalResult",
     "EpisodeSeeder",
+    "EvalResult",
     "episode_seeds",
-    "wilson_interval",
     "evaluate_policy",
     "evaluate_skills",
+    "wilson_interval",
 ]
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
+
+#: Domain-separation constant of the evaluation seed stream (ASCII "EVAL").
+EVAL_STREAM = 0x4556414C
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -91,9 +96,11 @@ def _skill_code(skill: int | str) -> int:
 def episode_seeds(seed: int, skill: int | str, n_episodes: int) -> list[int]:
     """The env seeds of the ``n_episodes`` evaluation initial states of ``skill``.
 
-    Episode ``e`` gets ``SeedSequence([seed, skill, e]).generate_state(1)[0]`` (a 32-bit seed):
-    the list for ``n`` episodes is a prefix of the list for ``n + 1``, and seeds of different
-    skills and evaluation seeds are unrelated.
+    Episode ``e`` gets ``SeedSequence([EVAL_STREAM, seed, skill, e]).generate_state(1)[0]`` (a
+    32-bit seed): the list for ``n`` episodes is a prefix of the list for ``n + 1``, and seeds of
+    different skills and evaluation seeds are unrelated. ``EVAL_STREAM`` separates these seeds
+    from the demonstration-collection seeds (``ppl_rl.data.episode_seeds``), so evaluation never
+    replays the initial states of the training demos, even with the same ``seed``.
 
     Args:
         seed: the evaluation seed (e.g. the run's seed).
@@ -108,7 +115,10 @@ def episode_seeds(seed: int, skill: int | str, n_episodes: int) -> list[int]:
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}.")
     code = _skill_code(skill)
-    return [int(np.random.SeedSequence([int(seed), code, e]).generate_state(1)[0]) for e in range(n_episodes)]
+    return [
+        int(np.random.SeedSequence([EVAL_STREAM, int(seed), code, e]).generate_state(1)[0])
+        for e in range(n_episodes)
+    ]
 
 
 class EpisodeSeeder(Transform):
@@ -242,7 +252,9 @@ def _wrap_env(env: EnvBase, seeds: Sequence[int], max_steps: int | None) -> Tran
         if max_steps <= 0:
             raise ValueError(f"max_steps must be > 0, got {max_steps}.")
         transforms.append(StepCounter(max_steps=max_steps, step_count_key="eval_step_count"))
-    return TransformedEnv(env, Compose(*transforms))
+    # auto_unwrap=False: never move the caller's own transforms into this wrapper (their
+    # container would then point at it once evaluation is over).
+    return TransformedEnv(env, Compose(*transforms), auto_unwrap=False)
 
 
 def _split_trajectories(batch: TensorDictBase) -> list[TensorDictBase]:
@@ -250,7 +262,7 @@ def _split_trajectories(batch: TensorDictBase) -> list[TensorDictBase]:
     ids = batch.get(("collector", "traj_ids"))
     change = torch.nonzero(ids[1:] != ids[:-1]).flatten() + 1
     bounds = [0, *change.tolist(), ids.shape[0]]
-    return [batch[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+    return [batch[a:b] for a, b in itertools.pairwise(bounds)]
 
 
 def evaluate_policy(
@@ -275,7 +287,7 @@ def evaluate_policy(
             ``ExplorationType.DETERMINISTIC`` and, if it is an ``nn.Module``, in eval mode (its
             training flag is restored afterwards).
         env_fn: a callable building the env (a fresh one is built and closed), or an env
-            instance (reused and left open).
+            instance (reused and left open; its generator is left seeded by the last episode).
         n_episodes: number of episodes (initial states).
         seed: evaluation seed; episode ``e`` uses ``episode_seeds(seed, skill, n)[e]``.
         max_steps: cap on control steps per episode (``None``: the env's own horizon).
@@ -310,18 +322,27 @@ def evaluate_policy(
     base_env = env_fn() if own_env else env_fn
     if not isinstance(base_env, EnvBase):
         raise TypeError(f"env_fn must build a torchrl EnvBase, got {type(base_env).__name__}.")
-    if not _has_key(base_env.full_observation_spec, keys.SUCCESS) and not _has_key(
-        base_env.full_done_spec, keys.SUCCESS
-    ):
-        raise ValueError(
-            f"The env has no '{keys.SUCCESS}' entry in its specs; observation keys: "
-            f"{list(base_env.observation_spec.keys(True, True))}."
-        )
-    if n_video and not _has_key(base_env.observation_spec, keys.IMAGE):
-        raise ValueError(f"n_video > 0 needs {keys.IMAGE} in the env's observations (render=True).")
-    env = _wrap_env(base_env, seeds, max_steps)
+    try:
+        if not _has_key(base_env.full_observation_spec, keys.SUCCESS) and not _has_key(
+            base_env.full_done_spec, keys.SUCCESS
+        ):
+            raise ValueError(
+                f"The env has no '{keys.SUCCESS}' entry in its specs; observation keys: "
+                f"{list(base_env.observation_spec.keys(True, True))}."
+            )
+        if n_video and not _has_key(base_env.observation_spec, keys.IMAGE):
+            raise ValueError(f"n_video > 0 needs {keys.IMAGE} in the env's observations (render=True).")
+        env = _wrap_env(base_env, seeds, max_steps)
+    except BaseException:
+        if own_env:
+            base_env.close()
+        raise
 
-    by_seed: dict[int, TensorDictBase] = {}
+    # Trajectories per seed; a list so that a (vanishingly unlikely) repeated seed still gets
+    # as many episodes as it appears in ``seeds``.
+    needed = collections.Counter(seeds)
+    by_seed: dict[int, list[TensorDictBase]] = collections.defaultdict(list)
+    n_done = 0
     was_training = policy.training if isinstance(policy, torch.nn.Module) else None
     if was_training:
         policy.eval()
@@ -330,7 +351,11 @@ def evaluate_policy(
     collector = None
     # fork_rng: torch's global generator is re-seeded per episode; the caller's RNG state
     # (training) must come out of evaluation untouched.
-    with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+    with (
+        torch.random.fork_rng(devices=[]),
+        torch.no_grad(),
+        set_exploration_type(ExplorationType.DETERMINISTIC),
+    ):
         try:
             collector = Collector(
                 env,
@@ -348,10 +373,11 @@ def evaluate_policy(
             for batch in collector:
                 for traj in _split_trajectories(batch):
                     s = int(traj[0].get(keys.EPISODE_SEED).item())
-                    if s in seeds and s not in by_seed:
-                        by_seed[s] = traj
+                    if len(by_seed[s]) < needed[s]:
+                        by_seed[s].append(traj)
+                        n_done += 1
                         bar.update(1)
-                if len(by_seed) >= n_episodes:
+                if n_done >= n_episodes:
                     break
         finally:
             bar.close()
@@ -367,7 +393,7 @@ def evaluate_policy(
     lengths: list[int] = []
     videos: list[str] = []
     for e, s in enumerate(seeds):
-        traj = by_seed[s]
+        traj = by_seed[s].pop(0)
         ok = bool(traj.get(("next", keys.SUCCESS)).any())
         successes.append(ok)
         lengths.append(int(traj.shape[0]))

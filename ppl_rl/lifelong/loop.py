@@ -20,7 +20,6 @@ run computes the same numbers as an uninterrupted one on the same machine.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,15 @@ from ppl_rl.config import Config, to_dict
 from ppl_rl.lifelong.strategies import Strategy, make_strategy
 
 log = logging.getLogger(__name__)
+
+
+def phase_seed(seed: int, phase: int, salt: int = 0) -> int:
+    """Seed of the global RNG at the start of a phase (0: pre-training, k: lifelong stage k).
+
+    Reseeding at every phase boundary makes each phase independent of how the previous ones were
+    computed (in this process, or loaded from a checkpoint by a resumed run).
+    """
+    return (seed * 1_000_003 + phase * 7_919 + salt) % (2**63)
 
 
 def default_run_dir(cfg: Config) -> Path:
@@ -78,6 +86,7 @@ class LifelongExperiment:
         self.text = None
         self.strategy: Strategy | None = None
         self.datasets: dict[str, Any] = {}
+        self._probes: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ data
     def _ensure_demos(self) -> None:
@@ -97,7 +106,7 @@ class LifelongExperiment:
                 continue
             collect_demos(suite=cfg.env.suite, skills=[skill], episodes=n, image_size=cfg.env.image_size,
                           seed=cfg.data.seed, out=self.demo_root, lighting=cfg.env.lighting,
-                          flow_backend=cfg.data.flow_backend, overwrite=False)
+                          flow_backend=cfg.data.flow_backend, overwrite=False, progress=self.progress)
         self.run.mark_done("demos", {"root": str(self.demo_root)})
 
     def _dataset(self, skill: str):
@@ -116,13 +125,43 @@ class LifelongExperiment:
 
         cfg = self.cfg
         sid = self.skill_ids[skill]
-        policy = self.strategy.eval_policy(self.text, skill, sid, mode=mode, seed=cfg.eval.seed + sid)
+        # seed=None: the evaluator reseeds the global generator at every episode, so each episode
+        # is reproducible on its own whatever the order of evaluation.
+        policy = self.strategy.eval_policy(self.text, skill, sid, mode=mode, seed=None)
         env = make_policy_env(cfg, skill, lighting=lighting, with_flow=self._needs_flow())
         try:
             return evaluate_policy(policy, env, episodes or cfg.eval.episodes, seed=cfg.eval.seed, skill=sid,
                                    progress=self.progress, desc=f"eval {skill} ({mode})")
         finally:
             env.close()
+
+    def _eval_entry(self, skill: str, mode: str) -> dict:
+        """Evaluation of ``skill`` as a results entry, with the policy's action digest."""
+        entry = self._evaluate(skill, mode).to_dict()
+        entry["action_digest"] = self._action_digest(skill, mode)
+        return entry
+
+    def _action_digest(self, skill: str, mode: str) -> str:
+        """sha256 of the action chunks the policy predicts for fixed demo windows of ``skill``.
+
+        The same digest at two stages means the policy acts on that skill bit for bit the same
+        (how ``scoped`` PPL and task-specific adapters keep old skills exactly).
+        """
+        import hashlib
+
+        if skill not in self._probes:
+            from ppl_rl.data.dataset import DemoDataset
+
+            ds = DemoDataset(self.demo_root, skill, n_obs_steps=self.cfg.policy.n_obs_steps,
+                             horizon=self.cfg.policy.horizon, text_encoder=self.text, suite=self.cfg.env.suite,
+                             seed=12345, verify=False)
+            self._probes[skill] = ds.sample(8)
+        sid = self.skill_ids[skill]
+        policy = self.strategy.eval_policy(self.text, skill, sid, mode=mode, seed=0)
+        actor = policy.module[-1]
+        with torch.no_grad():
+            chunk = actor(self._probes[skill].clone())[keys.ACTION_CHUNK]
+        return hashlib.sha256(chunk.contiguous().numpy().tobytes()).hexdigest()
 
     def _needs_flow(self) -> bool:
         q = getattr(self.strategy, "query", None)
@@ -171,10 +210,11 @@ class LifelongExperiment:
                 ema.update()
                 bar.update(1)
                 if step % 50 == 0 or step == total_steps - 1:
-                    self.logger.log_scalar(f"train/{name}/loss", float(loss), step=step)
-                    bar.set_postfix(loss=f"{float(loss):.4f}")
+                    value = loss.detach().item()
+                    self.logger.log_scalar(f"train/{name}/loss", value, step=step)
+                    bar.set_postfix(loss=f"{value:.4f}")
             record: dict[str, Any] = {"segment": seg, "step": bounds[seg][1], "train_s": time.perf_counter() - t0,
-                                      "loss": float(loss)}
+                                      "loss": loss.detach().item()}
             if eval_skill is not None:
                 with ema.average_parameters(s.modules):
                     res = self._evaluate(eval_skill, "open")
@@ -202,10 +242,23 @@ class LifelongExperiment:
                 "train_s": sum(h["train_s"] for h in history)}
 
     # ------------------------------------------------------------------ the run
-    def run_all(self) -> dict:
-        """Runs (or resumes) every stage and writes ``results.json``; returns the results."""
-        from ppl_rl.data.dataset import compute_stats, make_replay_subset, MultiSkillDataset
+    def run_all(self, stop_after: str | None = None) -> dict:
+        """Runs (or resumes) every stage and writes ``results.json``; returns the results.
 
+        Args:
+            stop_after: ``"pretrain"`` stops after pre-training and its evaluation (the run folder
+                can then be continued by the same command without it). ``None`` runs everything.
+
+        A finished run (``results.json`` present) is not recomputed: its results are returned.
+        """
+        from ppl_rl.data.dataset import MultiSkillDataset, compute_stats, make_replay_subset
+        from ppl_rl.results import load_results
+
+        if stop_after not in (None, "pretrain"):
+            raise ValueError(f"stop_after must be None or 'pretrain', got {stop_after!r}")
+        if (self.path / "results.json").exists():
+            log.info("%s is a finished run; returning its results", self.path)
+            return load_results(self.path / "results.json")
         cfg = self.cfg
         t_start = time.perf_counter()
         torch.manual_seed(cfg.seed)
@@ -223,6 +276,7 @@ class LifelongExperiment:
         stage_info: list[dict] = []
 
         # --- pre-training
+        torch.manual_seed(phase_seed(cfg.seed, 0))
         groups = s.setup_pretrain()
         params_pre = s.trainable_parameters()
         if self.run.has_checkpoint("pretrain_final"):
@@ -230,6 +284,7 @@ class LifelongExperiment:
             phase = self.run.payload("pretrain/train")
         else:
             sampler = MultiSkillDataset.from_datasets(pre_ds, seed=cfg.seed)
+            torch.manual_seed(phase_seed(cfg.seed, 0, salt=1))
             phase = self._train_phase("pretrain", groups, sampler, cfg.train.pretrain_steps, None)
             self.run.save_checkpoint("pretrain_final", {"modules": s.modules.state_dict()})
             self.run.mark_done("pretrain/train", phase)
@@ -238,13 +293,15 @@ class LifelongExperiment:
         if self.run.is_done("pretrain/eval"):
             pre_eval = self.run.payload("pretrain/eval")
         else:
-            pre_eval = {sk: self._evaluate(sk, "open").to_dict() for sk in self.pretrain_skills}
+            pre_eval = {sk: self._eval_entry(sk, "open") for sk in self.pretrain_skills}
             self.run.mark_done("pretrain/eval", pre_eval)
         stage_info.append({"stage": 0, "name": "pretrain", "skills": self.pretrain_skills,
                            "trainable_parameters": params_pre, "train_s": phase["train_s"]})
 
         # --- lifelong stages
         stage_evals: list[dict] = []
+        if stop_after == "pretrain":
+            return self._results(pre_eval, stage_info, stage_evals, time.perf_counter() - t_start)
         if s.lifelong:
             replay = []
             if cfg.method == "er":
@@ -252,6 +309,7 @@ class LifelongExperiment:
             for k, skill in enumerate(self.lifelong_skills, start=1):
                 sid = self.skill_ids[skill]
                 name = f"stage{k}"
+                torch.manual_seed(phase_seed(cfg.seed, k))
                 groups = s.setup_stage(k, skill, sid)
                 n_params = s.trainable_parameters()
                 current = self._dataset(skill)
@@ -260,7 +318,9 @@ class LifelongExperiment:
                     phase = self.run.payload(f"{name}/train")
                 else:
                     sampler = s.train_data(k, skill, current, replay)
+                    torch.manual_seed(phase_seed(cfg.seed, k, salt=1))
                     phase = self._train_phase(name, groups, sampler, cfg.train.lifelong_steps, skill)
+                    phase["action_digest"] = self._action_digest(skill, "open")
                     self.run.save_checkpoint(f"{name}_final", {"modules": s.modules.state_dict()})
                     self.run.mark_done(f"{name}/train", phase)
                 s.register_skill(skill, sid)
@@ -270,11 +330,12 @@ class LifelongExperiment:
                     ev = self.run.payload(f"{name}/eval")
                 else:
                     earlier = self.pretrain_skills + self.lifelong_skills[: k - 1]
-                    ev = {m: {sk: self._evaluate(sk, m).to_dict() for sk in earlier} for m in self._modes()}
+                    ev = {m: {sk: self._eval_entry(sk, m) for sk in earlier} for m in self._modes()}
                     self.run.mark_done(f"{name}/eval", ev)
                 stage_evals.append(ev)
                 info = {"stage": k, "name": name, "skills": [skill], "trainable_parameters": n_params,
                         "train_s": phase["train_s"], "best_segment": phase["best_segment"],
+                        "action_digest": phase["action_digest"],
                         "checkpoints": [h["eval"] for h in phase["history"]]}
                 if cfg.method == "er":
                     info["replay_bytes"] = int(sum(r.nbytes() for r in replay))
@@ -346,7 +407,7 @@ class LifelongExperiment:
         from ppl_rl.results import results_to_markdown, write_results
 
         path = self.path / "results.json"
-        write_results(path, results, overwrite=True)  # a resumed run recomputes the same results
+        write_results(path, results)
         (self.path / "results.md").write_text(results_to_markdown([results]))
         for mode, lr in results["lifelong"].items():
             fm = lr["full_matrix"]
@@ -355,11 +416,14 @@ class LifelongExperiment:
                                          title=f"{results['method']} ({mode})")
         self.logger.log_scalar("eval/pretrain_mean", results["pretrain"]["mean"], step=0)
         for mode, lr in results["lifelong"].items():
-            for key in ("fwt", "bwt"):
-                if key in lr and lr[key] is not None and not (isinstance(lr[key], float) and math.isnan(lr[key])):
-                    self.logger.log_scalar(f"eval/{mode}/{key}", float(lr[key]), step=0)
+            for key in ("fwt", "bwt", "nbt", "auc"):
+                value = lr[key]["mean"]
+                if value is not None:
+                    self.logger.log_scalar(f"eval/{mode}/{key}", float(value), step=0)
 
 
-def run_experiment(cfg: Config, resume: bool = True, overwrite: bool = False, progress: bool = True) -> dict:
+def run_experiment(cfg: Config, resume: bool = True, overwrite: bool = False, progress: bool = True,
+                   stop_after: str | None = None) -> dict:
     """Builds and runs a :class:`LifelongExperiment`; returns its results dict."""
-    return LifelongExperiment(cfg, resume=resume, overwrite=overwrite, progress=progress).run_all()
+    exp = LifelongExperiment(cfg, resume=resume, overwrite=overwrite, progress=progress)
+    return exp.run_all(stop_after=stop_after)

@@ -46,7 +46,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-__all__ = ["SuccessMatrix", "FwtVariant"]
+__all__ = ["FwtVariant", "SuccessMatrix"]
 
 FwtVariant = Literal["max", "mean"]
 
@@ -85,9 +85,11 @@ class SuccessMatrix:
         self.skills = [str(s) for s in skills]
         if len(set(self.skills)) != len(self.skills):
             raise ValueError(f"Duplicate skill names in {self.skills}.")
-        arr = np.array(
-            [[np.nan if v is None else v for v in row] for row in matrix], dtype=np.float64
-        ) if not isinstance(matrix, np.ndarray) else matrix.astype(np.float64)
+        arr = (
+            np.array([[np.nan if v is None else v for v in row] for row in matrix], dtype=np.float64)
+            if not isinstance(matrix, np.ndarray)
+            else matrix.astype(np.float64)
+        )
         k = len(self.skills)
         if arr.ndim != 2 or arr.shape != (k, k):
             raise ValueError(

@@ -20,9 +20,9 @@ method                         pre-training         new skill            sees ol
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
-import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
@@ -183,17 +183,33 @@ class LoRAStrategy(Strategy):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.lora = TaskLoRA(self.policy.model, rank=self.cfg.baseline.lora_rank)
+        self._training_skill: str | None = None
+
+    def _enable_adapters(self, enabled: bool) -> None:
+        from peft.tuners.tuners_utils import BaseTunerLayer
+
+        for m in self.policy.model.modules():
+            if isinstance(m, BaseTunerLayer):
+                m.enable_adapters(enabled)
 
     def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+        self._enable_adapters(True)
         self.lora.add_adapter(skill)  # freezes everything but the new adapter
+        self._training_skill = skill
         params = list(self.lora.adapter_parameters(skill).values())
         return [{"params": params, "lr": self.cfg.train.lr_prompt}]
 
+    def register_skill(self, skill: str, skill_id: int) -> None:
+        if skill == self._training_skill:
+            self._training_skill = None
+
     def eval_policy(self, text_module, skill, skill_id, mode="open", seed=None):
         if skill in self.lora.adapters:
-            self.lora.set_adapter(skill, trainable=False)
+            self._enable_adapters(True)
+            # The adapter being trained stays trainable (evaluation of FWT checkpoints mid-stage).
+            self.lora.set_adapter(skill, trainable=skill == self._training_skill)
         else:
-            self.lora.disable_adapters()
+            self._enable_adapters(False)
         return super().eval_policy(text_module, skill, skill_id, mode, seed)
 
     def structure(self) -> dict[str, Any]:
@@ -223,6 +239,7 @@ class PPLStrategy(Strategy):
         )
         #: The pool takes part once it holds trained components (always, with pre-trained prompts).
         self.pool_active = self.pretrain_prompts
+        self._plain_loss: DiffusionLoss | None = None
         super().__init__(cfg, state_dim, action_dim, text_dim, stats)
         self.modules.update({"query": self.query, "pool": self.pool})
 
@@ -231,6 +248,13 @@ class PPLStrategy(Strategy):
 
     def prompt_module(self) -> TensorDictModuleBase | None:
         return _PoolPrompt(self)
+
+    def loss(self, batch: TensorDictBase) -> TensorDictBase:
+        if not self.pool_active:  # pre-training of the no-pre-trained-prompts ablation
+            if self._plain_loss is None:
+                self._plain_loss = DiffusionLoss(self.policy)
+            return self._plain_loss(batch)
+        return self.loss_module(batch)
 
     def setup_pretrain(self) -> ParamGroups:
         self.modules.requires_grad_(True)
@@ -300,6 +324,15 @@ class _PoolPrompt(TensorDictModuleBase):
         s = self.strategy
         if not s.pool_active:
             return tensordict
+        if self.mode == "scoped":
+            # Skills learned before the pool took part (pre-training skills of the
+            # no-pre-trained-prompts ablation) run without prompts, as they were learned.
+            skill = tensordict.get(s.pool.scope_key)
+            known = [int(v) in s.pool.skills for v in skill.reshape(-1).tolist()]
+            if not any(known):
+                return tensordict
+            if not all(known):
+                raise ValueError("a scoped batch mixes skills with and without prompts; evaluate them apart")
         previous = s.pool.mode
         s.pool.mode = self.mode
         try:
@@ -326,9 +359,5 @@ def make_strategy(cfg: Config, state_dim: int, action_dim: int, text_dim: int, s
     if cfg.method not in STRATEGIES:
         raise ValueError(f"unknown method {cfg.method!r}; valid: {', '.join(STRATEGIES)}")
     strategy = STRATEGIES[cfg.method](cfg, state_dim, action_dim, text_dim, stats)
-    return strategy.to_device(cfg.device) if hasattr(strategy, "to_device") else strategy
-
-
-def move_to(strategy: Strategy, device: str | torch.device) -> Strategy:
-    strategy.modules.to(device)
+    strategy.modules.to(cfg.device)
     return strategy

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
@@ -305,11 +305,11 @@ class DiffusionPolicy(nn.Module):
         """
         c = self.config
         cond = self.encode_obs(obs)
-        cache = self.model.encode_condition(cond, prompt)
+        scheduler = self.inference_scheduler
+        cache = self.model.precompute_steps(self.model.encode_condition(cond, prompt), scheduler.timesteps)
         sample = torch.randn(
             (cond.shape[0], c.horizon, c.action_dim), generator=generator, device=self.device, dtype=cond.dtype
         )
-        scheduler = self.inference_scheduler
         for t in scheduler.timesteps:
             model_out = self.model.denoise(sample, t, cache)
             sample = scheduler.step(model_out, t, sample, generator=generator, return_dict=False)[0]
@@ -339,6 +339,7 @@ class DiffusionActor(TensorDictModuleBase):
         >>> policy = DiffusionPolicy(state_dim=10, action_dim=4, embed_dim=32, n_layers=1)
         >>> policy.normalizer.set_stats({"state": dict(min=-torch.ones(10), max=torch.ones(10)),
         ...                              "action": dict(min=-torch.ones(4), max=torch.ones(4))})
+        >>> from tensordict import TensorDict
         >>> actor = DiffusionActor(policy, seed=0)
         >>> td = TensorDict({STATE_HISTORY: torch.zeros(2, 2, 10)}, batch_size=[2])
         >>> actor(td)[ACTION].shape
@@ -404,7 +405,9 @@ class DiffusionActor(TensorDictModuleBase):
         if is_init is not None:
             need = need | is_init.reshape(n, -1).any(-1).to(need.device)
         if need.any():
-            sub = flat.select(*self.in_keys, strict=False)
+            # The whole step is passed on (not only `in_keys`): the prompt module may read keys
+            # decided after construction (the skill id once the pool is switched to "scoped").
+            sub = flat.exclude("next")
             idx = need.nonzero().squeeze(-1)
             if idx.numel() < n:
                 sub = sub[idx]

@@ -104,6 +104,15 @@ class PrefixSelfAttention(nn.Module):
         self.k_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
         self.v_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
         self.out_proj = nn.Linear(embed_dim, embed_dim, bias=bias)
+        self._mask_cache: dict[tuple[int, int, str], Tensor] = {}
+
+    def _mask(self, n_tokens: int, n_prefix: int, device: torch.device) -> Tensor:
+        # Memoised: the sampler asks for the same mask at every denoising step of every layer.
+        key = (n_tokens, n_prefix, str(device))
+        mask = self._mask_cache.get(key)
+        if mask is None:
+            mask = self._mask_cache[key] = prefix_causal_mask(n_tokens, n_prefix, self.causal, device=device)
+        return mask
 
     def project_prompt(self, prompt: Tensor | None) -> tuple[Tensor, Tensor] | None:
         """Project a layer prompt ``[B, Lp, D]`` into per-head prefix keys and values.
@@ -171,7 +180,7 @@ class PrefixSelfAttention(nn.Module):
         else:
             # `is_causal` would align the triangle to the top-left corner and hide the prefix
             # from early tokens, so the prefix-aware mask is built explicitly.
-            mask = prefix_causal_mask(t, n_prefix, self.causal, device=x.device)
+            mask = self._mask(t, n_prefix, x.device)
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p)
         return self.out_proj(_merge_heads(out))
 

@@ -9,6 +9,7 @@ raises a clear error.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -71,21 +72,9 @@ class Normalizer(nn.Module):
         for name, mode in self.modes.items():
             if name not in stats:
                 continue
-            s = stats[name]
             scale_buf: Tensor = getattr(self, f"{name}_scale")
             offset_buf: Tensor = getattr(self, f"{name}_offset")
-
-            def get(field: str, name=name, s=s) -> Tensor:
-                if field not in s:
-                    raise KeyError(f"stats for {name!r} ({self.modes[name]}) need {field!r}, got {list(s)}")
-                value = torch.as_tensor(s[field], dtype=scale_buf.dtype, device=scale_buf.device)
-                if value.shape != scale_buf.shape:
-                    raise ValueError(
-                        f"stats[{name!r}][{field!r}] has shape {tuple(value.shape)}, "
-                        f"expected {tuple(scale_buf.shape)}"
-                    )
-                return value
-
+            get = functools.partial(self._stat, name, stats[name], scale_buf)
             if mode == "min_max":
                 lo, hi = get("min"), get("max")
                 rng = hi - lo
@@ -101,6 +90,16 @@ class Normalizer(nn.Module):
                 scale, offset = torch.ones_like(scale_buf), torch.zeros_like(offset_buf)
             scale_buf.copy_(scale)
             offset_buf.copy_(offset)
+
+    def _stat(self, name: str, stats: Mapping[str, Tensor], like: Tensor, field: str) -> Tensor:
+        if field not in stats:
+            raise KeyError(f"stats for {name!r} ({self.modes[name]}) need {field!r}, got {list(stats)}")
+        value = torch.as_tensor(stats[field], dtype=like.dtype, device=like.device)
+        if value.shape != like.shape:
+            raise ValueError(
+                f"stats[{name!r}][{field!r}] has shape {tuple(value.shape)}, expected {tuple(like.shape)}"
+            )
+        return value
 
     def is_set(self, name: str) -> bool:
         """Whether statistics for ``name`` have been set."""

@@ -88,7 +88,10 @@ class PrimitivePromptPool(TensorDictModuleBase):
     that a stage's components can be frozen as a whole. In ``"open"`` mode every component takes
     part; in ``"scoped"`` mode a sample of a registered skill uses only the components that
     existed when the skill was registered (:meth:`register_skill`), which reproduces the skill's
-    prompts exactly after later expansions. Weights of components out of scope are reported as 0.
+    prompts bit for bit after later expansions, whatever else is in the batch (scoped mode sums
+    the components elementwise; open mode, used for training, uses a faster matmul). Weights of
+    components out of scope are reported as 0. The trainable flags are not saved in the
+    ``state_dict``: call :meth:`freeze_old` again after loading.
 
     Args:
         n_components: components of the first chunk (``M_pre``).
@@ -103,11 +106,14 @@ class PrimitivePromptPool(TensorDictModuleBase):
         seed: seed of the initialisation (and of later expansions). Default 0.
 
     Example:
+        >>> import torch
         >>> pool = PrimitivePromptPool(20, n_layers=4, prompt_length=8, embed_dim=128, query_dim=64)
         >>> prompt, alpha = pool(torch.randn(3, 64))
         >>> prompt.shape, alpha.shape
         (torch.Size([3, 4, 8, 128]), torch.Size([3, 20]))
-        >>> pool.register_skill(0); pool.expand(5); pool.freeze_old()
+        >>> pool.register_skill(0)  # skill 0 is learned with the first 20 components
+        20
+        >>> pool.expand(5); pool.freeze_old()
         >>> pool.num_components, pool.num_trainable_parameters()
         (25, 21120)
     """
@@ -125,10 +131,13 @@ class PrimitivePromptPool(TensorDictModuleBase):
         seed: int = 0,
     ) -> None:
         super().__init__()
-        for name, value in dict(
-            n_components=n_components, n_layers=n_layers, prompt_length=prompt_length,
-            embed_dim=embed_dim, query_dim=query_dim,
-        ).items():
+        for name, value in {
+            "n_components": n_components,
+            "n_layers": n_layers,
+            "prompt_length": prompt_length,
+            "embed_dim": embed_dim,
+            "query_dim": query_dim,
+        }.items():
             if int(value) < 1:
                 raise ValueError(f"PrimitivePromptPool: {name} must be >= 1, got {value}")
         if prompt_length % 2:
@@ -177,7 +186,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
 
     def _new_chunk(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         def existing(plist: nn.ParameterList) -> torch.Tensor | None:
-            return torch.cat([p.detach().reshape(p.shape[0], -1).cpu() for p in plist]) if len(plist) else None
+            return (
+                torch.cat([p.detach().reshape(p.shape[0], -1).cpu() for p in plist]) if len(plist) else None
+            )
 
         # Seeded by the stage (number of existing components) so that expanding a reloaded
         # pool draws the same components as expanding the original one.
@@ -244,7 +255,7 @@ class PrimitivePromptPool(TensorDictModuleBase):
         return self.skills[key]
 
     # ------------------------------------------------------------------ computation
-    def _combine(self, q: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _combine(self, q: torch.Tensor, n: int, exact: bool) -> tuple[torch.Tensor, torch.Tensor]:
         # Uses exactly the first n components: slicing (not masking) keeps a scoped skill's
         # arithmetic identical whatever was appended later, hence bit-for-bit equal outputs.
         chunks, count = [], 0
@@ -258,13 +269,17 @@ class PrimitivePromptPool(TensorDictModuleBase):
         K = torch.cat([c[1] for c in chunks])
         A = torch.cat([c[2] for c in chunks])
         alpha = F.cosine_similarity(q.unsqueeze(-2) * A, K, dim=-1)  # [B, n]
-        # A running sum of elementwise products rather than one matmul: a GEMM's rounding
-        # depends on the batch size and the number of components (blocking), elementwise
-        # arithmetic does not, so a sample's prompt is the same bits in any batch.
         flat = P.reshape(P.shape[0], -1)
-        prompt = alpha[:, :1] * flat[0]
-        for m in range(1, P.shape[0]):
-            prompt = prompt + alpha[:, m : m + 1] * flat[m]
+        if exact:
+            # A running sum of elementwise products: a GEMM's rounding depends on the batch size
+            # (blocking), elementwise arithmetic does not, so a sample's prompt is the same bits
+            # in any batch. About 6x slower than the matmul at batch 64 and 45 components, hence
+            # only in scoped mode (evaluation of old skills).
+            prompt = alpha[:, :1] * flat[0]
+            for m in range(1, P.shape[0]):
+                prompt = prompt + alpha[:, m : m + 1] * flat[m]
+        else:
+            prompt = alpha @ flat
         return prompt.reshape(q.shape[0], *P.shape[1:]), alpha
 
     def compute(
@@ -288,14 +303,14 @@ class PrimitivePromptPool(TensorDictModuleBase):
         q = query.reshape(-1, self.query_dim)
         m = self.num_components
         if self.mode == "open":
-            prompt, alpha = self._combine(q, m)
+            prompt, alpha = self._combine(q, m, exact=False)
         else:
             scopes = self._scopes(skill, q.shape[0])
             prompt = q.new_zeros(q.shape[0], self.n_layers, self.prompt_length, self.embed_dim)
             alpha = q.new_zeros(q.shape[0], m)
             for n in sorted(set(scopes)):
                 idx = torch.tensor([i for i, s in enumerate(scopes) if s == n], device=q.device)
-                p_n, a_n = self._combine(q[idx], n)
+                p_n, a_n = self._combine(q[idx], n, exact=True)
                 prompt = prompt.index_copy(0, idx, p_n)
                 alpha = alpha.index_copy(0, idx, F.pad(a_n, (0, m - n)))
         return (
@@ -338,7 +353,10 @@ class PrimitivePromptPool(TensorDictModuleBase):
                     f"PrimitivePromptPool: mode 'scoped' needs {self.scope_key!r} in the tensordict"
                 )
             if not isinstance(skill, torch.Tensor):
-                skill = skill.tolist() if hasattr(skill, "tolist") else skill
+                # Instructions (NonTensorData / NonTensorStack) as skills.
+                from ppl_rl.modules.text import _flatten_strings
+
+                skill, _ = _flatten_strings(skill, self.scope_key)
         prompt, alpha = self.compute(query, skill)
         tensordict.set(PROMPT, prompt)
         tensordict.set(PROMPT_WEIGHTS, alpha)
@@ -352,8 +370,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
         self.skills = dict(state.get("skills", {}))
         self.mode = state.get("mode", self.mode)
 
-    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
-                              unexpected_keys, error_msgs):  # noqa: D401
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
         # A checkpoint taken after more expansions holds more chunks: rebuild the chunk list with
         # the saved sizes before the ParameterLists (loaded after this method) read them.
         sizes = []
@@ -367,8 +386,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
                     for i in range(len(sizes))
                 )
                 setattr(self, name, plist)
-        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
-                                      unexpected_keys, error_msgs)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
 
     def extra_repr(self) -> str:
         return (

@@ -29,6 +29,7 @@ class FlowEncoder(nn.Module):
         flow_scale: pixels mapped to 1. Default 2.0.
 
     Example:
+        >>> import torch
         >>> FlowEncoder()(torch.zeros(5, 2, 64, 64)).shape
         torch.Size([5, 64])
     """
@@ -82,6 +83,7 @@ class MotionAwareQuery(TensorDictModuleBase):
         flow_scale: flow pixels mapped to 1 before ``Phi``. Default 2.0.
 
     Example:
+        >>> from tensordict import TensorDict
         >>> qnet = MotionAwareQuery(text_dim=384, query_dim=64)
         >>> td = TensorDict({TEXT_EMBEDDING: torch.randn(3, 384), FLOW: torch.randn(3, 2, 64, 64)}, [3])
         >>> qnet(td)[PROMPT_QUERY].shape
@@ -103,13 +105,17 @@ class MotionAwareQuery(TensorDictModuleBase):
         if query not in QUERY_TYPES:
             raise ValueError(f"MotionAwareQuery: unknown query {query!r}; valid: {QUERY_TYPES}")
         if text_dim < 1 or query_dim < 1:
-            raise ValueError(f"MotionAwareQuery: text_dim and query_dim must be >= 1, got {text_dim}, {query_dim}")
+            raise ValueError(
+                f"MotionAwareQuery: text_dim and query_dim must be >= 1, got {text_dim}, {query_dim}"
+            )
         self.text_dim, self.query_dim = int(text_dim), int(query_dim)
         self.flow_channels = int(flow_channels)
         self.query_type = query
         self.uses_flow = query == "text_flow"
         self.phi = (
-            FlowEncoder(flow_channels, flow_feature_dim, conv_channels, flow_scale) if self.uses_flow else None
+            FlowEncoder(flow_channels, flow_feature_dim, conv_channels, flow_scale)
+            if self.uses_flow
+            else None
         )
         in_features = text_dim + (flow_feature_dim if self.uses_flow else 0)
         self.f_prompt = MLP(

@@ -147,9 +147,16 @@ def _build_tiny_clip(dim: int, seed: int, max_length: int) -> tuple[nn.Module, s
 
     tokenizer = _tiny_clip_tokenizer()
     config = CLIPTextConfig(
-        vocab_size=len(tokenizer), hidden_size=dim, intermediate_size=2 * dim, num_hidden_layers=2,
-        num_attention_heads=2, max_position_embeddings=max_length, bos_token_id=tokenizer.bos_token_id,
-        eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id, projection_dim=dim,
+        vocab_size=len(tokenizer),
+        hidden_size=dim,
+        intermediate_size=2 * dim,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        max_position_embeddings=max_length,
+        bos_token_id=tokenizer.bos_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+        pad_token_id=tokenizer.pad_token_id,
+        projection_dim=dim,
     )
     # Seeded locally so building the encoder does not consume the caller's random stream.
     with torch.random.fork_rng(devices=[]):
@@ -185,6 +192,7 @@ class TextEmbedding(TensorDictModuleBase):
             message says what to install or where to point ``model``.
 
     Example:
+        >>> from tensordict import TensorDict
         >>> text = TextEmbedding("tiny-clip")
         >>> text.embed(["grasp the cube", "open the drawer"]).shape
         torch.Size([2, 32])

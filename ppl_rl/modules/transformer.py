@@ -12,8 +12,9 @@ action token sees every condition token.
 Cost: everything about the condition except the diffusion-step token depends only on the
 observation, so :meth:`PromptDiT.encode_condition` computes once per action chunk the
 observation/text condition tokens, every layer's cross-attention keys/values for them, and every
-layer's projected prompt, and :meth:`PromptDiT.denoise` reuses them at each denoising step; only the
-one diffusion-step token is projected per step. :meth:`PromptDiT.forward` is the uncached path
+layer's projected prompt, and :meth:`PromptDiT.denoise` reuses them at each denoising step; the
+diffusion-step token's keys/values for all sampler steps come from one batched pass
+(:meth:`PromptDiT.precompute_steps`). :meth:`PromptDiT.forward` is the uncached path
 (used in training, one denoising step per sample) and gives the same result.
 """
 
@@ -115,9 +116,13 @@ class DiTDecoderLayer(nn.Module):
             prompt: this layer's raw prompt ``[B, Lp, D]`` or ``None``.
             prompt_kv: this layer's projected prompt (takes precedence over ``prompt``).
         """
-        x = x + self.dropout(self.self_attn(self.norm1(x), prompt=prompt, prompt_kv=prompt_kv))
-        x = x + self.dropout(self.cross_attn(self.norm2(x), memory_kv=memory_kv))
-        return x + self.dropout(self.ffn(self.norm3(x)))
+        x = x + self._drop(self.self_attn(self.norm1(x), prompt=prompt, prompt_kv=prompt_kv))
+        x = x + self._drop(self.cross_attn(self.norm2(x), memory_kv=memory_kv))
+        return x + self._drop(self.ffn(self.norm3(x)))
+
+    def _drop(self, x: Tensor) -> Tensor:
+        # Skipping the module call in eval saves per-step overhead in the 10-step sampling loop.
+        return self.dropout(x) if self.training and self.dropout.p > 0 else x
 
 
 @dataclass
@@ -129,11 +134,15 @@ class ConditionCache:
             observation/text condition tokens (the diffusion-step token is added per step).
         prompt_kv: per layer, the projected prefix keys/values ``[B, H, Lp/2, Dh]`` or ``None``.
         batch_size: ``B``.
+        step_kv: optional table ``{diffusion step: per-layer (k, v) [1, H, 1, Dh]}`` of the
+            diffusion-step token, filled by :meth:`PromptDiT.precompute_steps` for the sampler's
+            steps (one batched pass instead of one small pass per step).
     """
 
     memory_kv: list[tuple[Tensor, Tensor]]
     prompt_kv: list[tuple[Tensor, Tensor] | None]
     batch_size: int
+    step_kv: dict[int, list[tuple[Tensor, Tensor]]] | None = None
 
 
 class PromptDiT(nn.Module):
@@ -257,10 +266,13 @@ class PromptDiT(nn.Module):
             raise ValueError(
                 f"noisy action must be [B, {self.horizon}, {self.action_dim}], got {tuple(sample.shape)}"
             )
-        return self.drop(self.input_emb(sample) + self.pos_emb)
+        return self._drop(self.input_emb(sample) + self.pos_emb)
+
+    def _drop(self, x: Tensor) -> Tensor:
+        return self.drop(x) if self.training and self.drop.p > 0 else x
 
     def _step_token(self, timestep: Tensor) -> Tensor:
-        return self.cond_encoder(self.drop(self.time_emb(timestep)[:, None] + self.cond_pos_emb[:, :1]))
+        return self.cond_encoder(self._drop(self.time_emb(timestep)[:, None] + self.cond_pos_emb[:, :1]))
 
     def _decode(self, x: Tensor, memory_kv, prompts=None, prompt_kv=None) -> Tensor:
         for i, layer in enumerate(self.layers):
@@ -291,7 +303,7 @@ class PromptDiT(nn.Module):
         self._check_cond(cond)
         t = self._timesteps(timestep, b, sample.device)
         tokens = torch.cat([self.time_emb(t)[:, None], cond], dim=1)
-        memory = self.cond_encoder(self.drop(tokens + self.cond_pos_emb))
+        memory = self.cond_encoder(self._drop(tokens + self.cond_pos_emb))
         memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
         return self._decode(self._embed_actions(sample), memory_kv, prompts=self._layer_prompts(prompt, b))
 
@@ -307,7 +319,7 @@ class PromptDiT(nn.Module):
         """
         self._check_cond(cond)
         b = cond.shape[0]
-        memory = self.cond_encoder(self.drop(cond + self.cond_pos_emb[:, 1:]))
+        memory = self.cond_encoder(self._drop(cond + self.cond_pos_emb[:, 1:]))
         memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
         prompt_kv = [
             layer.self_attn.project_prompt(p) for layer, p in zip(self.layers, self._layer_prompts(prompt, b))
@@ -328,12 +340,39 @@ class PromptDiT(nn.Module):
         b = sample.shape[0]
         if cache.batch_size != b:
             raise ValueError(f"cache was built for batch {cache.batch_size}, sample has batch {b}")
-        step = self._step_token(self._timesteps(timestep, b, sample.device))
+        step_kv = None
+        if cache.step_kv is not None and (not torch.is_tensor(timestep) or timestep.numel() == 1):
+            step_kv = cache.step_kv.get(int(timestep))
+        if step_kv is None:
+            step = self._step_token(self._timesteps(timestep, b, sample.device))
+            step_kv = [layer.cross_attn.project_memory(step) for layer in self.layers]
         memory_kv = []
-        for layer, (k, v) in zip(self.layers, cache.memory_kv):
-            k_t, v_t = layer.cross_attn.project_memory(step)
+        for (k_t, v_t), (k, v) in zip(step_kv, cache.memory_kv):
+            if k_t.shape[0] != b:
+                k_t, v_t = k_t.expand(b, -1, -1, -1), v_t.expand(b, -1, -1, -1)
             memory_kv.append((torch.cat([k_t, k], dim=2), torch.cat([v_t, v], dim=2)))
         return self._decode(self._embed_actions(sample), memory_kv, prompt_kv=cache.prompt_kv)
+
+    def precompute_steps(self, cache: ConditionCache, timesteps: Tensor) -> ConditionCache:
+        """Fill ``cache.step_kv`` for the scalar diffusion steps ``timesteps`` (e.g. the DDIM steps).
+
+        The diffusion-step token depends on the step only, so its cross-attention keys/values for
+        all sampler steps are computed in one batched pass; :meth:`denoise` then looks them up.
+
+        Args:
+            cache: from :meth:`encode_condition`.
+            timesteps: 1-D integer tensor of diffusion steps.
+
+        Returns:
+            ``cache`` (modified in place).
+        """
+        t = torch.as_tensor(timesteps, device=self.pos_emb.device).reshape(-1)
+        tokens = self._step_token(t)  # [S, 1, D]
+        per_layer = [layer.cross_attn.project_memory(tokens) for layer in self.layers]
+        cache.step_kv = {
+            int(step): [(k[i : i + 1], v[i : i + 1]) for k, v in per_layer] for i, step in enumerate(t.tolist())
+        }
+        return cache
 
     def moe_balance_loss(self) -> Tensor | None:
         """Mean over layers of the MoE load-balancing losses of the last pass (``None`` if dense)."""

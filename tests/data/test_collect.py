@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 import torch
 
@@ -13,7 +15,8 @@ SKILL = "grasp_cube"
 
 
 def _collect(out, **kw):
-    args = dict(suite="tabletop", skills=[SKILL], episodes=2, image_size=16, seed=0, out=out, progress=False)
+    args = {"suite": "tabletop", "skills": [SKILL], "episodes": 2, "image_size": 16, "seed": 0, "out": out,
+            "progress": False}
     args.update(kw)
     return collect_demos(**args)
 
@@ -42,7 +45,7 @@ def test_collect_writes_a_complete_folder(tmp_path):
 def test_same_seed_bit_identical_other_seed_differs(tmp_path):
     a = _collect(tmp_path / "a")
     b = _collect(tmp_path / "b")
-    c = _collect(tmp_path / "c", seed=1)
+    _collect(tmp_path / "c", seed=1)
     meta = [read_meta(skill_dir(tmp_path / x, "tabletop", SKILL)) for x in "abc"]
     assert meta[0]["checksum"] == meta[1]["checksum"]
     assert meta[0]["checksum"] != meta[2]["checksum"]
@@ -92,13 +95,14 @@ def test_unknown_skill_lists_valid_names(tmp_path):
         _collect(tmp_path, skills=["juggle"])
 
 
-def test_recipe_prints_summary(tmp_path, capsys):
+def test_recipe_prints_summary(tmp_path, capsys, monkeypatch):
     import importlib.util
     from pathlib import Path
 
     spec = importlib.util.spec_from_file_location(
         "collect_demos_recipe", Path(__file__).parents[2] / "recipes" / "collect_demos.py")
     recipe = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, recipe)  # dataclasses look the module up
     spec.loader.exec_module(recipe)
     recipe.main([f"skills=[{SKILL}]", "episodes=1", "image_size=16", f"out={tmp_path}", "progress=false"])
     out = capsys.readouterr().out

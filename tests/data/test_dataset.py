@@ -47,7 +47,7 @@ def test_sample_shapes(demo_root):
     assert b[ACTION].shape == (8, 4, ACTION_DIM)
     assert b[ACTION_IS_PAD].shape == (8, 4)
     assert b[SKILL_ID].shape == (8,) and (b[SKILL_ID] == 0).all()
-    assert TEXT_EMBEDDING not in b.keys()
+    assert TEXT_EMBEDDING not in b
     assert len(ds) == sum(LENGTHS) and ds.n_episodes == 3
     assert IMAGE not in DemoDataset(demo_root, "grasp_cube", seed=0).sample(2).keys(True)
 
@@ -107,7 +107,8 @@ def test_same_seed_same_batches_and_resume(demo_root):
 
 def test_text_embedding_computed_once(demo_root):
     class CountingEncoder:
-        calls = []
+        def __init__(self):
+            self.calls = []
 
         def embed(self, texts):
             self.calls.append(list(texts))
@@ -196,3 +197,13 @@ def test_open_errors_surface_through_the_dataset(tmp_path):
     write_skill(tmp_path, "grasp_cube", [4])
     with pytest.raises(ValueError, match="pad_action"):
         DemoDataset(tmp_path, "grasp_cube", pad_action="zero")
+
+
+def test_episode_access(demo_root):
+    ds = DemoDataset(demo_root, "grasp_cube", seed=0)
+    ep = ds.episode(2)
+    assert ep.batch_size == torch.Size([LENGTHS[2]])
+    assert torch.equal(ep[STATE], synthetic_episode(2, LENGTHS[2])[STATE])
+    assert not ep.is_memmap()
+    with pytest.raises(IndexError):
+        ds.episode(3)

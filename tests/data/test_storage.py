@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from demo_synth import SUITE, synthetic_episode, write_skill
 
 from ppl_rl.data.storage import (
     FORMAT_VERSION,
@@ -16,8 +17,6 @@ from ppl_rl.data.storage import (
     skill_dir,
 )
 from ppl_rl.keys import ACTION, EPISODE, FLOW, IMAGE, SKILL_ID, STATE, STEP
-
-from demo_synth import SUITE, synthetic_episode, write_skill
 
 
 def test_round_trip_values_and_meta(tmp_path):
@@ -60,10 +59,9 @@ def test_non_empty_folder_refused_without_overwrite(tmp_path):
 def test_crash_during_overwrite_keeps_old_folder(tmp_path):
     write_skill(tmp_path, "s", [3])
     path = skill_dir(tmp_path, SUITE, "s")
-    with pytest.raises(RuntimeError, match="simulated crash"):
-        with DemoWriter(path, capacity=10, overwrite=True) as w:
-            w.add_episode(synthetic_episode(0, 4))
-            raise RuntimeError("simulated crash")
+    with pytest.raises(RuntimeError, match="simulated crash"), DemoWriter(path, capacity=10, overwrite=True) as w:
+        w.add_episode(synthetic_episode(0, 4))
+        raise RuntimeError("simulated crash")
     _, meta = open_demo_folder(path)
     assert meta["n_steps"] == 3
     assert sorted(p.name for p in path.parent.iterdir()) == ["s"]
@@ -79,6 +77,12 @@ def test_writer_rejects_bad_episodes(tmp_path):
         w.add_episode(synthetic_episode(0, 3))
         with pytest.raises(ValueError, match="capacity 4 exceeded"):
             w.add_episode(synthetic_episode(1, 3))
+
+
+def _array_file(folder, key):
+    # tensordict.memmap layout: one ``.memmap`` file per key, nested keys as sub-folders.
+    parts = key if isinstance(key, tuple) else (key,)
+    return folder / "storage" / ("/".join(parts) + ".memmap")
 
 
 @pytest.fixture
@@ -101,28 +105,29 @@ def test_missing_meta_means_incomplete(folder):
 
 
 def test_missing_array_file(folder):
-    (folder / "storage" / "action.memmap").unlink()
+    f = _array_file(folder, ACTION)
+    f.unlink()
     with pytest.raises(DemoDatasetError, match="missing") as e:
         open_demo_folder(folder)
-    assert "action.memmap" in str(e.value)
+    assert str(f) in str(e.value)
 
 
 def test_truncated_file(folder):
-    f = folder / "storage" / "observation" / "image.memmap"
+    f = _array_file(folder, IMAGE)
     f.write_bytes(f.read_bytes()[:-10])
     with pytest.raises(DemoDatasetError, match="truncated") as e:
         open_demo_folder(folder)
-    assert "image.memmap" in str(e.value)
+    assert str(f) in str(e.value)
 
 
 def test_checksum_mismatch(folder):
-    f = folder / "storage" / "observation" / "state.memmap"
+    f = _array_file(folder, STATE)
     raw = bytearray(f.read_bytes())
     raw[5] ^= 0xFF  # same size, different bytes
     f.write_bytes(bytes(raw))
     with pytest.raises(DemoDatasetError, match="checksum mismatch") as e:
         open_demo_folder(folder)
-    assert "state.memmap" in str(e.value)
+    assert str(f) in str(e.value)
     open_demo_folder(folder, verify=False)  # sizes only: opens
 
 

@@ -40,7 +40,10 @@ class ReachEnv(EnvBase):
         self.action_spec = Bounded(-1.0, 1.0, shape=(1,))
         self.reward_spec = Unbounded(shape=(1,))
         self.done_spec = Composite(
-            {k: Categorical(2, shape=(1,), dtype=torch.bool) for k in (keys.DONE, keys.TERMINATED, keys.TRUNCATED)}
+            {
+                k: Categorical(2, shape=(1,), dtype=torch.bool)
+                for k in (keys.DONE, keys.TERMINATED, keys.TRUNCATED)
+            }
         )
 
     def _obs(self) -> TensorDict:

@@ -8,15 +8,15 @@ import sys
 
 import pytest
 import torch
-from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from fake_env import TOL, ReachEnv, expert_policy, noisy_policy, right_only_policy, target_of_seed  # noqa: E402
+from fake_env import TOL, ReachEnv, expert_policy, noisy_policy, right_only_policy, target_of_seed
 
-from ppl_rl import keys  # noqa: E402
-from ppl_rl.evaluation import (  # noqa: E402
+from ppl_rl import keys
+from ppl_rl.evaluation import (
     EpisodeSeeder,
     EvalResult,
     episode_seeds,
@@ -53,6 +53,13 @@ def test_episode_seeds_are_fixed_prefix_stable_and_skill_specific():
         episode_seeds(0, 0, 0)
     with pytest.raises(TypeError):
         episode_seeds(0, 1.5, 3)
+
+
+def test_evaluation_seeds_differ_from_demo_seeds():
+    data = pytest.importorskip("ppl_rl.data")
+    for skill in range(9):
+        demo = set(data.episode_seeds(0, skill, 500))
+        assert not demo & set(episode_seeds(0, skill, 100))
 
 
 def test_seeder_sets_initial_states_and_stamps_seed():
@@ -153,7 +160,9 @@ def test_policy_module_eval_mode_restored():
 
 
 def test_videos_written(tmp_path):
-    res = evaluate_policy(right_only_policy, ReachEnv, 4, seed=3, video_dir=tmp_path, n_video=2, progress=False)
+    res = evaluate_policy(
+        right_only_policy, ReachEnv, 4, seed=3, video_dir=tmp_path, n_video=2, progress=False
+    )
     assert len(res.videos) == 2
     for path, s, ok in zip(res.videos, res.seeds, res.successes):
         assert os.path.getsize(path) > 100
@@ -189,3 +198,40 @@ def test_evaluate_skills_by_name_and_index():
     assert out["b"].seeds == episode_seeds(0, 1, 8)
     d = out["b"].to_dict()
     assert EvalResult.from_dict(d) == out["b"]
+
+
+def test_env_without_success_is_rejected_and_closed():
+    closed = []
+
+    def env_fn():
+        e = ReachEnv()
+        del e.observation_spec[keys.SUCCESS]
+        e.close = lambda *a, **k: closed.append(1)
+        return e
+
+    with pytest.raises(ValueError, match="no 'success' entry"):
+        evaluate_policy(expert_policy, env_fn, 2, seed=0, progress=False)
+    assert closed == [1]
+
+
+def test_repeated_seed_gets_all_its_episodes(monkeypatch):
+    import ppl_rl.evaluation.evaluate as ev
+
+    monkeypatch.setattr(ev, "episode_seeds", lambda seed, skill, n: [7, 8, 7][:n])
+    res = ev.evaluate_policy(right_only_policy, ReachEnv, 3, seed=0, progress=False)
+    assert res.seeds == [7, 8, 7]
+    assert res.successes[0] == res.successes[2] and res.episode_lengths[0] == res.episode_lengths[2]
+
+
+def test_transformed_env_is_not_unwrapped_or_modified():
+    from torchrl.envs import StepCounter
+
+    user_env = TransformedEnv(ReachEnv(), Compose(InitTracker(), StepCounter()))
+    transforms_before = list(user_env.transform)
+    res = evaluate_policy(right_only_policy, user_env, 6, seed=3, progress=False)
+    plain = evaluate_policy(right_only_policy, ReachEnv, 6, seed=3, progress=False)
+    assert (res.successes, res.episode_lengths) == (plain.successes, plain.episode_lengths)
+    assert list(user_env.transform) == transforms_before
+    assert all(t.container is user_env for t in user_env.transform)
+    td = user_env.rollout(3, expert_policy)
+    assert "step_count" in td

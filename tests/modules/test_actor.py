@@ -13,13 +13,13 @@ from ppl_rl.modules.normalize import Normalizer
 
 S, A, DT = 6, 4, 16
 STATS = {
-    STATE: dict(min=-2 * torch.ones(S), max=2 * torch.ones(S), mean=torch.zeros(S), std=torch.ones(S)),
-    ACTION: dict(min=-torch.ones(A), max=torch.ones(A), mean=torch.zeros(A), std=torch.ones(A)),
+    STATE: {"min": -2 * torch.ones(S), "max": 2 * torch.ones(S), "mean": torch.zeros(S), "std": torch.ones(S)},
+    ACTION: {"min": -torch.ones(A), "max": torch.ones(A), "mean": torch.zeros(A), "std": torch.ones(A)},
 }
 
 
 def _policy(**kw) -> DiffusionPolicy:
-    cfg = dict(state_dim=S, action_dim=A, text_dim=DT, embed_dim=32, n_layers=2, n_heads=4)
+    cfg = {"state_dim": S, "action_dim": A, "text_dim": DT, "embed_dim": 32, "n_layers": 2, "n_heads": 4}
     policy = DiffusionPolicy(**{**cfg, **kw})
     policy.set_normalization_stats(STATS)
     return policy.eval()
@@ -32,8 +32,8 @@ def _obs(b: int) -> TensorDict:
 # ---------------------------------------------------------------- normaliser
 @pytest.mark.parametrize("mode", ["min_max", "mean_std"])
 def test_normalizer_round_trip(mode):
-    stats = {"x": dict(min=torch.tensor([0.0, -3.0, 5.0]), max=torch.tensor([2.0, 3.0, 5.0]),
-                       mean=torch.tensor([1.0, 0.0, 5.0]), std=torch.tensor([0.5, 2.0, 0.0]))}
+    stats = {"x": {"min": torch.tensor([0.0, -3.0, 5.0]), "max": torch.tensor([2.0, 3.0, 5.0]),
+                       "mean": torch.tensor([1.0, 0.0, 5.0]), "std": torch.tensor([0.5, 2.0, 0.0])}}
     norm = Normalizer({"x": mode}, {"x": [3]}, stats=stats)
     x = torch.randn(7, 3) + torch.tensor([1.0, 0.0, 5.0])
     assert torch.allclose(norm.unnormalize("x", norm.normalize("x", x)), x, atol=1e-4)
@@ -49,10 +49,10 @@ def test_normalizer_errors_and_state_dict():
     with pytest.raises(KeyError, match="unknown normalised key"):
         norm.normalize("y", torch.zeros(2))
     with pytest.raises(ValueError, match="shape"):
-        norm.set_stats({"x": dict(min=torch.zeros(3), max=torch.ones(3))})
+        norm.set_stats({"x": {"min": torch.zeros(3), "max": torch.ones(3)}})
     with pytest.raises(KeyError, match="'max'"):
-        norm.set_stats({"x": dict(min=torch.zeros(2))})
-    norm.set_stats({"x": dict(min=torch.zeros(2), max=torch.ones(2))})
+        norm.set_stats({"x": {"min": torch.zeros(2)}})
+    norm.set_stats({"x": {"min": torch.zeros(2), "max": torch.ones(2)}})
     fresh = Normalizer({"x": "min_max"}, {"x": [2]})
     fresh.load_state_dict(norm.state_dict())
     assert torch.equal(fresh.normalize("x", torch.ones(2)), torch.ones(2))
@@ -111,7 +111,7 @@ def test_save_load_round_trip(tmp_path):
     loaded = DiffusionPolicy(DiffusionPolicyConfig(**ckpt["config"])).eval()
     loaded.load_state_dict(ckpt["state_dict"])  # stats come back from the buffers
     obs = _obs(2)
-    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    g = lambda: torch.Generator().manual_seed(3)
     assert torch.equal(loaded.predict_chunk(obs, generator=g()), policy.predict_chunk(obs, generator=g()))
 
 
@@ -176,8 +176,8 @@ def test_actor_prompt_module_runs_once_per_chunk():
     runs = []
 
     class FakePromptModule(torch.nn.Module):
-        in_keys = [TEXT_EMBEDDING]
-        out_keys = [PROMPT]
+        in_keys = (TEXT_EMBEDDING,)
+        out_keys = (PROMPT,)
 
         def forward(self, td):
             runs.append(td.batch_size[0])
@@ -222,3 +222,26 @@ def test_ema_update_copy_and_context():
     assert torch.allclose(target.weight, expected)
     with pytest.raises(RuntimeError, match="build a new EMA"):
         ema.copy_to(torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.Linear(2, 2)))
+
+
+def test_actor_with_scoped_prompt_pool_pipeline():
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    from ppl_rl.keys import PROMPT_QUERY, SKILL_ID
+    from ppl_rl.modules.prompt_pool import PrimitivePromptPool
+
+    policy = _policy()
+    pool = PrimitivePromptPool(4, n_layers=2, prompt_length=8, embed_dim=32, query_dim=8)
+    pool.register_skill(0)
+    pipeline = TensorDictSequential(
+        TensorDictModule(torch.nn.Linear(DT, 8), [TEXT_EMBEDDING], [PROMPT_QUERY]), pool
+    )
+    actor = DiffusionActor(policy, prompt_module=pipeline, seed=0)
+    pool.mode = "scoped"  # switched after the actor was built: the skill id must still reach it
+    td = _obs(2)
+    td[SKILL_ID] = torch.zeros(2, 1, dtype=torch.long)
+    out = actor(td.clone())
+    assert out[ACTION].shape == (2, A)
+    reference = DiffusionActor(policy, seed=0)
+    td_prompt = pipeline(td.clone())
+    assert torch.equal(reference(td_prompt)[ACTION_CHUNK], out[ACTION_CHUNK])

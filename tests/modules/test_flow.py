@@ -56,8 +56,12 @@ class MovingSquareEnv(EnvBase):
         self.pos += 1
         done = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
         return TensorDict(
-            {IMAGE: self._frames(), "reward": torch.zeros(*self.batch_size, 1), "done": done,
-             "terminated": done.clone()},
+            {
+                IMAGE: self._frames(),
+                "reward": torch.zeros(*self.batch_size, 1),
+                "done": done,
+                "terminated": done.clone(),
+            },
             batch_size=self.batch_size,
         )
 
@@ -184,8 +188,12 @@ def test_with_package_env_if_available():
     check_env_specs(env)
     td = env.reset()
     assert torch.count_nonzero(td[FLOW]) == 0
-    roll = env.rollout(3)
-    assert roll["next", FLOW].shape[-3:] == (2, 64, 64)
+    roll = env.rollout(6, policy=envs.make_expert(env.base_env, seed=0), break_when_any_done=False)
+    flows = roll["next", FLOW]
+    assert flows.shape == (6, 2, 64, 64)
+    # The gripper moves under the expert: the camera sees motion, the static table does not.
+    assert flows.abs().amax() > 0.5
+    assert (flows.norm(dim=-3) > 0.5).float().mean() < 0.5
 
 
 def test_on_replay_buffer_sample():
@@ -252,3 +260,12 @@ def test_raft_resizes_and_rescales(monkeypatch, tmp_path):
     seq = torch.zeros(3, 3, 32, 32, dtype=torch.uint8)
     out = t(TensorDict({IMAGE: seq}, batch_size=[3]))[FLOW]
     assert torch.count_nonzero(out[0]) == 0 and torch.allclose(out[1:, 0], torch.tensor(1.0))
+
+
+def test_transform_pickles_for_worker_processes():
+    import pickle
+
+    t = pickle.loads(pickle.dumps(OpticalFlowTransform(backend="farneback")))
+    frames = torch.stack([square_frame(4 + i, 8) for i in range(2)])
+    flow = t(TensorDict({IMAGE: frames}, batch_size=[2]))[FLOW]
+    assert abs(inner_mean(flow[1])[0].item() - 1.0) < 0.3

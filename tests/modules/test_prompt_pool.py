@@ -132,13 +132,14 @@ def test_scoped_mode_reproduces_old_skill_bit_for_bit():
     mixed = pool.compute(query, torch.tensor([0, 1, 0, 1]))
     assert torch.equal(mixed[0][[0, 2]], before[PROMPT][[0, 2]])
     pool.mode = "open"
-    open_prompt, open_alpha = pool(query)
-    assert torch.equal(mixed[0][[1, 3]], open_prompt[[1, 3]])
+    open_prompt, _ = pool(query)
+    # Open mode uses a matmul (fast, batch-dependent rounding): equal up to rounding.
+    assert torch.allclose(mixed[0][[1, 3]], open_prompt[[1, 3]], atol=1e-6)
     assert not torch.allclose(open_prompt[0], before[PROMPT][0])  # open mode interferes
     # Instructions work as skills too; unknown skills are a clear error.
     pool.register_skill("press the button")
     pool.mode = "scoped"
-    assert torch.equal(pool.compute(query[:1], ["press the button"])[0], open_prompt[:1])
+    assert torch.allclose(pool.compute(query[:1], ["press the button"])[0], open_prompt[:1], atol=1e-6)
     with pytest.raises(KeyError, match="skill 7 is not registered"):
         pool.compute(query, torch.full((4,), 7))
     with pytest.raises(KeyError, match="skill_id"):
@@ -170,3 +171,23 @@ def test_state_dict_round_trip_across_expansions():
     small = make_pool(3, seed=1).state_dict()
     fresh.load_state_dict(small)
     assert fresh.chunk_sizes == [3] and fresh.skills == {}
+
+
+def test_scoped_by_instruction_in_a_tensordict():
+    from ppl_rl.keys import INSTRUCTION
+
+    pool = make_pool(3, scope_key=INSTRUCTION)
+    pool.register_skill("grasp the cube")
+    pool.expand(2)
+    pool.register_skill("press the button")
+    pool.mode = "scoped"
+    assert pool.in_keys == [PROMPT_QUERY, INSTRUCTION]
+    query = torch.randn(2, DQ)
+    rows = [
+        TensorDict({PROMPT_QUERY: query[i], INSTRUCTION: text}, [])
+        for i, text in enumerate(["grasp the cube", "press the button"])
+    ]
+    out = pool(torch.stack(rows))
+    assert torch.equal(out[PROMPT][0], pool.compute(query[:1], ["grasp the cube"])[0][0])
+    assert torch.count_nonzero(out[PROMPT_WEIGHTS][0, 3:]) == 0
+    assert torch.count_nonzero(out[PROMPT_WEIGHTS][1, 3:]) == 2

@@ -16,7 +16,8 @@ DT, DQ, HW = 12, 8, 16
 
 def make_td(*batch):
     return TensorDict(
-        {TEXT_EMBEDDING: torch.randn(*batch, DT), FLOW: torch.randn(*batch, 2, HW, HW)}, batch_size=list(batch)
+        {TEXT_EMBEDDING: torch.randn(*batch, DT), FLOW: torch.randn(*batch, 2, HW, HW)},
+        batch_size=list(batch),
     )
 
 

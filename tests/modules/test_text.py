@@ -93,8 +93,16 @@ def test_clip_from_local_folder_and_empty_tokenizer_trap(tmp_path):
 
     tok = _tiny_clip_tokenizer()
     config = CLIPTextConfig(
-        vocab_size=len(tok), hidden_size=8, intermediate_size=16, num_hidden_layers=1, num_attention_heads=2,
-        max_position_embeddings=77, bos_token_id=0, eos_token_id=1, pad_token_id=1, projection_dim=8,
+        vocab_size=len(tok),
+        hidden_size=8,
+        intermediate_size=16,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        max_position_embeddings=77,
+        bos_token_id=0,
+        eos_token_id=1,
+        pad_token_id=1,
+        projection_dim=8,
     )
     model = CLIPTextModel(config)
     good = tmp_path / "clip"

@@ -33,6 +33,18 @@ def test_cache_path_equals_uncached_path(with_prompt):
     assert torch.allclose(dit.denoise(x2, t2, cache), dit(x2, t2, cond, prompt), atol=1e-5)
 
 
+def test_precomputed_step_table_equals_per_step_projection():
+    dit = _dit()
+    x, _, cond, prompt = _inputs()
+    steps = torch.tensor([90, 50, 0])
+    cache = dit.precompute_steps(dit.encode_condition(cond, prompt), steps)
+    assert sorted(cache.step_kv) == [0, 50, 90]
+    for t in steps:
+        assert torch.allclose(dit.denoise(x, t, cache), dit(x, t, cond, prompt), atol=1e-5)
+    # A step outside the table falls back to the per-step projection.
+    assert torch.allclose(dit.denoise(x, torch.tensor(7), cache), dit(x, 7, cond, prompt), atol=1e-5)
+
+
 def test_prompt_changes_output_and_gets_gradient():
     dit = _dit()
     x, t, cond, prompt = _inputs()

@@ -1,0 +1,94 @@
+"""Measures the scripted experts' success rate per skill.
+
+Usage::
+
+    python -m ppl_rl.envs.check_experts --episodes 100 [--suite tabletop] [--skills a b]
+        [--noise 0.1] [--render]
+
+Prints one line per skill: success rate, mean/max episode length, horizon. Exits with status 1
+when a skill's rate is below ``--min-success`` (default 0.95).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def check_skill(suite: str, skill: str, episodes: int, noise: float, render: bool, seed: int = 0
+                ) -> dict:
+    """Runs ``episodes`` seeded expert episodes of one skill.
+
+    Args:
+        suite: suite name.
+        skill: skill name.
+        episodes: number of episodes (initial states from ``env.set_seed(seed)``).
+        noise: expert action noise.
+        render: whether the env renders images (slower; success does not depend on it).
+        seed: env and expert seed.
+
+    Returns:
+        A dict with ``success_rate``, ``mean_len``, ``max_len``, ``horizon``, ``seconds``.
+    """
+    import torch
+
+    from ppl_rl import keys
+    from ppl_rl.envs import make_env, make_expert
+
+    env = make_env(suite=suite, skill=skill, render=render, seed=seed)
+    expert = make_expert(env, seed=seed, noise=noise)
+    successes, lengths, failed = [], [], []
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for _ in range(episodes):
+            td = env.rollout(env.skill.horizon, policy=expert, break_when_any_done=True)
+            successes.append(bool(td["next", keys.SUCCESS].any()))
+            if not successes[-1]:
+                failed.append(len(successes) - 1)
+            lengths.append(td.shape[0])
+    env.close()
+    return {
+        "success_rate": sum(successes) / episodes,
+        "mean_len": sum(lengths) / episodes,
+        "max_len": max(lengths),
+        "horizon": env.skill.horizon,
+        "seconds": time.perf_counter() - t0,
+        "failed_episodes": failed,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", default="tabletop")
+    parser.add_argument("--skills", nargs="*", default=None, help="default: every skill")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--noise", type=float, default=0.1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--render", action="store_true")
+    parser.add_argument("--min-success", type=float, default=0.95)
+    args = parser.parse_args(argv)
+
+    import torch
+
+    from ppl_rl.envs import get_suite
+
+    torch.set_num_threads(1)
+    suite = get_suite(args.suite)
+    names = args.skills or suite.skill_names
+    ok = True
+    print(f"{'skill':<22} {'stage':<9} {'success':>8} {'mean_len':>9} {'max_len':>8} {'horizon':>8}")
+    for name in names:
+        r = check_skill(args.suite, name, args.episodes, args.noise, args.render, args.seed)
+        ok &= r["success_rate"] >= args.min_success
+        print(f"{name:<22} {suite.skill(name).stage:<9} {r['success_rate']:>8.2f} {r['mean_len']:>9.1f} "
+              f"{r['max_len']:>8d} {r['horizon']:>8d}   ({r['seconds']:.0f} s)"
+              + (f"  failed episodes: {r['failed_episodes']}" if r["failed_episodes"] else ""), flush=True)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

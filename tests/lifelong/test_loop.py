@@ -1,0 +1,159 @@
+"""End-to-end runs of the smoke profile: PPL and a baseline, scoped BWT, kill-and-resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ppl_rl.config import load_config
+from ppl_rl.lifelong.loop import LifelongExperiment, run_experiment
+from ppl_rl.results import load_results, validate_results
+
+ROOT = Path(__file__).resolve().parents[2]
+SMOKE = ["profile=smoke", "eval.episodes=2"]
+
+pytestmark = pytest.mark.slow
+
+
+def _comparable(results: dict) -> dict:
+    """Results without what legitimately differs between two runs: wall times and the folder."""
+
+    def strip(obj):
+        if isinstance(obj, dict):
+            return {k: strip(v) for k, v in obj.items()
+                    if k not in ("wall_time_s", "train_s", "run_dir", "videos")}
+        if isinstance(obj, list):
+            return [strip(v) for v in obj]
+        return obj
+
+    return strip(results)
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("runs")
+
+
+@pytest.fixture(scope="module")
+def ppl_results(workdir) -> dict:
+    cfg = load_config([*SMOKE, "method=ppl", f"run_dir={workdir / 'ppl'}"])
+    return run_experiment(cfg, progress=False)
+
+
+def test_ppl_smoke_results_follow_schema(ppl_results, workdir):
+    validate_results(ppl_results)
+    on_disk = load_results(workdir / "ppl" / "results.json")
+    assert _comparable(on_disk) == _comparable(json.loads(json.dumps(ppl_results)))
+    assert (workdir / "ppl" / "results.md").read_text().count("|") > 4
+    assert set(ppl_results["lifelong"]) == {"scoped", "open"}
+    assert (workdir / "ppl" / "success_matrix_scoped.png").stat().st_size > 1000
+    n_life = len(ppl_results["skills"]["lifelong"])
+    assert len(ppl_results["stages"]) == 1 + n_life
+
+
+def test_ppl_scoped_bwt_is_exactly_zero(ppl_results):
+    scoped = ppl_results["lifelong"]["scoped"]
+    # Exactly, not approximately: old skills run on the very components and weights they had.
+    assert scoped["bwt"]["mean"] == 0.0
+    assert all(v == 0.0 for v in scoped["bwt"]["per_stage"].values() if v is not None)
+    assert scoped["bwt_pretrain"] == 0.0
+
+
+def test_ppl_lifelong_trains_only_new_components(ppl_results):
+    stages = ppl_results["stages"]
+    m_new, prompt = 2, load_config(SMOKE).prompt  # smoke profile: m_new = 2
+    per_component = 2 * prompt.query_dim + load_config(SMOKE).policy.n_layers * prompt.prompt_length * 64
+    assert prompt.m_new == m_new
+    for stage in stages[1:]:
+        assert stage["trainable_parameters"] == m_new * per_component
+    assert stages[0]["trainable_parameters"] > 10 * stages[1]["trainable_parameters"]
+
+
+def test_baseline_smoke_end_to_end(workdir):
+    cfg = load_config([*SMOKE, "method=lora", f"run_dir={workdir / 'lora'}"])
+    results = run_experiment(cfg, progress=False)
+    validate_results(results)
+    assert results["method"] == "lora"
+    assert set(results["lifelong"]) == {"open"}
+    # Task-specific adapters leave earlier skills untouched as well.
+    assert results["lifelong"]["open"]["bwt"]["mean"] == 0.0
+
+
+def test_finished_run_is_returned_not_recomputed(ppl_results, workdir):
+    cfg = load_config([*SMOKE, "method=ppl", f"run_dir={workdir / 'ppl'}"])
+    t0 = time.perf_counter()
+    again = run_experiment(cfg, progress=False)
+    assert time.perf_counter() - t0 < 30
+    assert _comparable(again) == _comparable(json.loads(json.dumps(ppl_results)))
+
+
+def test_run_folder_of_another_config_is_refused(ppl_results, workdir):
+    from ppl_rl.rundir import ConfigMismatchError
+
+    cfg = load_config([*SMOKE, "method=ppl", "train.lifelong_steps=7", f"run_dir={workdir / 'ppl'}"])
+    with pytest.raises(ConfigMismatchError, match="lifelong_steps"):
+        LifelongExperiment(cfg, progress=False)
+
+
+def test_killed_run_resumes_to_identical_results(ppl_results, workdir):
+    run_dir = workdir / "ppl_killed"
+    args = [*SMOKE, "method=ppl", f"run_dir={run_dir}", "quiet=true"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "ppl_continual.py"), *args], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    state = run_dir / "state.json"
+    deadline = time.monotonic() + 600
+    try:
+        # Kill in the middle of the first lifelong stage: after its first segment checkpoint.
+        while time.monotonic() < deadline and proc.poll() is None:
+            if state.exists() and "stage1/seg0" in state.read_text():
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run finished before it could be killed"
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert not (run_dir / "results.json").exists()
+    cfg = load_config(args[:-1])
+    resumed = run_experiment(cfg, progress=False)
+    assert _comparable(resumed)["lifelong"] == _comparable(ppl_results)["lifelong"]
+    assert _comparable(resumed)["pretrain"] == _comparable(ppl_results)["pretrain"]
+    assert [s["trainable_parameters"] for s in resumed["stages"]] == [
+        s["trainable_parameters"] for s in ppl_results["stages"]]
+
+
+def test_corrupt_checkpoint_is_named_and_results_kept(ppl_results, workdir):
+    from ppl_rl.rundir import CheckpointError
+
+    run_dir = workdir / "ppl"
+    ck = next(run_dir.rglob("stage1_final*.pt"))
+    data = bytearray(ck.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    ck.write_bytes(bytes(data))
+    (run_dir / "results.json").rename(run_dir / "results.keep.json")
+    try:
+        cfg = load_config([*SMOKE, "method=ppl", f"run_dir={run_dir}"])
+        with pytest.raises(CheckpointError, match="stage1_final"):
+            run_experiment(cfg, progress=False)
+    finally:
+        (run_dir / "results.keep.json").rename(run_dir / "results.json")
+    assert load_results(run_dir / "results.json")["method"] == "ppl"
+
+
+def test_unknown_names_list_the_valid_ones(workdir):
+    with pytest.raises(ValueError, match="valid: .*ppl"):
+        load_config(["method=nope"])
+    with pytest.raises(ValueError, match="valid: smoke"):
+        load_config(["profile=huge"])
+    cfg = load_config([*SMOKE, "data.lifelong_skills=[grasp_bananas]", f"run_dir={workdir / 'bad'}"])
+    with pytest.raises((KeyError, ValueError), match="grasp_banana"):
+        LifelongExperiment(cfg, progress=False)
