@@ -58,10 +58,12 @@ def make_pool(n_layers: int, d: int):
 
 def make_policy(**kw) -> DiffusionPolicy:
     policy = DiffusionPolicy(state_dim=S, action_dim=A, text_dim=DT, **kw)
-    policy.set_normalization_stats({
-        STATE: {"min": -torch.ones(S), "max": torch.ones(S)},
-        ACTION: {"min": -torch.ones(A), "max": torch.ones(A)},
-    })
+    policy.set_normalization_stats(
+        {
+            STATE: {"min": -torch.ones(S), "max": torch.ones(S)},
+            ACTION: {"min": -torch.ones(A), "max": torch.ones(A)},
+        }
+    )
     return policy
 
 
@@ -73,11 +75,14 @@ def make_prompt_module(policy: DiffusionPolicy):
 
 
 def batch(b: int) -> TensorDict:
-    return TensorDict({
-        STATE_HISTORY: torch.rand(b, 2, S) * 2 - 1,
-        TEXT_EMBEDDING: torch.randn(b, DT),
-        ACTION: torch.rand(b, 16, A) * 2 - 1,
-    }, [b])
+    return TensorDict(
+        {
+            STATE_HISTORY: torch.rand(b, 2, S) * 2 - 1,
+            TEXT_EMBEDDING: torch.randn(b, DT),
+            ACTION: torch.rand(b, 16, A) * 2 - 1,
+        },
+        [b],
+    )
 
 
 def train_step_fn(loss: DiffusionLoss, td: TensorDict):
@@ -175,9 +180,13 @@ def main() -> None:
             x = sched.step(eps, t, x, return_dict=False)[0]
 
     infer = interleaved(
-        {"no prompt": chunk_plain, "PPL, prompt once per chunk": chunk_ppl_cached,
-         "PPL, recomputed every step": chunk_ppl_uncached},
-        args.infer_iters, args.repeats,
+        {
+            "no prompt": chunk_plain,
+            "PPL, prompt once per chunk": chunk_ppl_cached,
+            "PPL, recomputed every step": chunk_ppl_uncached,
+        },
+        args.infer_iters,
+        args.repeats,
     )
 
     # ---------------------------------------------------------------- parameters per skill
@@ -194,17 +203,29 @@ def main() -> None:
     # ---------------------------------------------------------------- report
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average {load:.1f} on {os.cpu_count()} cores")
-    print(f"policy: {ft_params / 1e6:.2f}M parameters, d_model={plain.config.embed_dim}, "
-          f"layers={plain.config.n_layers}, heads={plain.config.n_heads}, horizon=16, "
-          f"threads={args.threads}, pool={pool_name} (M={M_PRE}, Lp={LP})")
-    print_table(f"\ntraining step, batch {args.batch} (median of {args.repeats} x {args.train_iters})",
-                train, "(a) transformer")
-    print_table(f"\none action chunk, batch 1, DDIM-{plain.config.num_inference_steps} "
-                f"(median of {args.repeats} x {args.infer_iters})", infer, "no prompt")
+    print(
+        f"policy: {ft_params / 1e6:.2f}M parameters, d_model={plain.config.embed_dim}, "
+        f"layers={plain.config.n_layers}, heads={plain.config.n_heads}, horizon=16, "
+        f"threads={args.threads}, pool={pool_name} (M={M_PRE}, Lp={LP})"
+    )
+    print_table(
+        f"\ntraining step, batch {args.batch} (median of {args.repeats} x {args.train_iters})",
+        train,
+        "(a) transformer",
+    )
+    print_table(
+        f"\none action chunk, batch 1, DDIM-{plain.config.num_inference_steps} "
+        f"(median of {args.repeats} x {args.infer_iters})",
+        infer,
+        "no prompt",
+    )
     print("\ntrainable parameters per new skill")
     print(f"{'method':<30}{'params':>12}{'% of policy':>14}")
-    for k, v in (("PPL (5 components)", ppl_new), ("LoRA (rank 8)", lora.num_parameters("new_skill")),
-                 ("full fine-tuning", ft_params)):
+    for k, v in (
+        ("PPL (5 components)", ppl_new),
+        ("LoRA (rank 8)", lora.num_parameters("new_skill")),
+        ("full fine-tuning", ft_params),
+    ):
         print(f"{k:<30}{v:>12,}{100 * v / ft_params:>13.2f}%")
 
 

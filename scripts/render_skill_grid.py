@@ -14,14 +14,14 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import matplotlib  # noqa: E402
+import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
+import matplotlib.pyplot as plt
+import torch
 
-from ppl_rl import keys  # noqa: E402
-from ppl_rl.envs import get_suite, make_env, make_expert  # noqa: E402
+from ppl_rl import keys
+from ppl_rl.envs import get_suite, make_env, make_expert
 
 
 def main() -> None:
@@ -44,7 +44,7 @@ def main() -> None:
         env = make_env(suite=args.suite, skill=skill.name, image_size=args.size, lighting=args.lighting,
                        seed=args.seed)
         td = env.rollout(skill.horizon, policy=make_expert(env, seed=args.seed), break_when_any_done=True)
-        frames = td["next", *keys.IMAGE]
+        frames = td[("next", *keys.IMAGE)]
         first = td[keys.IMAGE][0]
         mid = frames[len(frames) // 2]
         r, c = divmod(i, n_cols_skills)

@@ -9,6 +9,11 @@ Example:
 
 from __future__ import annotations
 
+import os
+
+# Headless rendering: the GL backend must be chosen before mujoco is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import torch
 
 from ppl_rl.envs.expert import ScriptedExpert, make_expert

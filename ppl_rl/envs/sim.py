@@ -56,9 +56,9 @@ class TabletopSim:
         self.data = mujoco.MjData(self.model)
         self.n_substeps = int(n_substeps)
         m = self.model
-        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
-        bid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731
-        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
+        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
+        bid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
+        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
         self._grip_qadr = np.array([m.jnt_qposadr[jid(n)] for n in ("grip_x", "grip_y", "grip_z")])
         self._finger_qadr = np.array([m.jnt_qposadr[jid(n)] for n in ("finger_left", "finger_right")])
         self._home = np.array(scene.GRIPPER_HOME)

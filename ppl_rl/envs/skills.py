@@ -10,8 +10,8 @@ offsets drawn once per episode, so demonstrations vary.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 

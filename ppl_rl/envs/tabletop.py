@@ -7,17 +7,17 @@ import os
 # Headless rendering needs the GL backend chosen before mujoco is imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from tensordict import NonTensorData, TensorDict, TensorDictBase  # noqa: E402
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded  # noqa: E402
-from torchrl.envs import EnvBase  # noqa: E402
+import mujoco
+import numpy as np
+import torch
+from tensordict import NonTensorData, TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
 
-from ppl_rl import keys  # noqa: E402
-from ppl_rl.envs.lighting import LightingSchedule  # noqa: E402
-from ppl_rl.envs.sim import STATE_DIM, TabletopSim  # noqa: E402
-from ppl_rl.envs.skills import SkillSpec  # noqa: E402
+from ppl_rl import keys
+from ppl_rl.envs.lighting import LightingSchedule
+from ppl_rl.envs.sim import STATE_DIM, TabletopSim
+from ppl_rl.envs.skills import SkillSpec
 
 ACTION_DIM = 4
 _EMPTY = torch.Size([])
@@ -89,14 +89,16 @@ class TabletopEnv(EnvBase):
         self.skill = skill
         self.suite_name = suite_name
         self.image_size = image_size
-        self.render = bool(render)
+        self.render_images = bool(render)
         self.lighting = LightingSchedule(lighting, skill.horizon)
         self.n_substeps = int(n_substeps)
         self.sim = TabletopSim(n_substeps=self.n_substeps, offscreen_size=max(image_size, 256))
         self.state_dim = STATE_DIM
         self.action_dim = ACTION_DIM
         # One renderer per env, reused for every frame (creating one costs a GL context).
-        self._renderer = mujoco.Renderer(self.sim.model, image_size, image_size) if self.render else None
+        self._renderer = (
+            mujoco.Renderer(self.sim.model, image_size, image_size) if self.render_images else None
+        )
         self._camera = "agentview"
         self._frame = np.empty((image_size, image_size, 3), dtype=np.uint8)
         self._rng = np.random.default_rng(0)
@@ -111,7 +113,7 @@ class TabletopEnv(EnvBase):
     # --- specs --------------------------------------------------------------------------
     def _make_specs(self) -> None:
         obs = {"state": Unbounded(shape=(STATE_DIM,), dtype=torch.float32, device=self.device)}
-        if self.render:
+        if self.render_images:
             s = self.image_size
             obs["image"] = Composite(
                 agentview=Bounded(0, 255, shape=(3, s, s), dtype=torch.uint8, device=self.device),
@@ -188,7 +190,7 @@ class TabletopEnv(EnvBase):
         if self.device.type != "cpu":
             state = state.to(self.device)
         obs = {"state": state}
-        if self.render:
+        if self.render_images:
             # ``_new_unsafe`` skips the checks of TensorDict's constructor: the content is built
             # here and known to be consistent, and the checks cost as much as the physics.
             obs["image"] = TensorDict._new_unsafe({"agentview": self._render_image()}, batch_size=_EMPTY,

@@ -1,0 +1,46 @@
+"""TensorDict modules and transforms of PPL, usable one by one in any TorchRL agent.
+
+Chain: :class:`OpticalFlowTransform` (env or replay-buffer transform) -> :class:`TextEmbedding`
+-> :class:`MotionAwareQuery` -> :class:`PrimitivePromptPool` -> :class:`DiffusionActor`
+(a :class:`DiffusionPolicy` whose :class:`PromptDiT` prefixes every self-attention layer with
+the pool's prompt).
+"""
+
+from __future__ import annotations
+
+from ppl_rl.modules.actor import EMA, DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
+from ppl_rl.modules.attention import CrossAttention, PrefixSelfAttention, prefix_causal_mask
+from ppl_rl.modules.flow import FLOW_BACKENDS, OpticalFlowTransform, RaftFlow, compute_flow, make_flow_estimator
+from ppl_rl.modules.lora import TaskLoRA
+from ppl_rl.modules.moe import MoEFeedForward
+from ppl_rl.modules.prompt_pool import POOL_MODES, PrimitivePromptPool, orthogonal_rows, split_prompt
+from ppl_rl.modules.query import QUERY_TYPES, FlowEncoder, MotionAwareQuery
+from ppl_rl.modules.text import TEXT_ENCODERS, TextEmbedding
+from ppl_rl.modules.transformer import PromptDiT
+
+__all__ = [
+    "CrossAttention",
+    "DiffusionActor",
+    "DiffusionPolicy",
+    "DiffusionPolicyConfig",
+    "EMA",
+    "FLOW_BACKENDS",
+    "FlowEncoder",
+    "MoEFeedForward",
+    "MotionAwareQuery",
+    "OpticalFlowTransform",
+    "POOL_MODES",
+    "PrefixSelfAttention",
+    "PrimitivePromptPool",
+    "PromptDiT",
+    "QUERY_TYPES",
+    "RaftFlow",
+    "TEXT_ENCODERS",
+    "TaskLoRA",
+    "TextEmbedding",
+    "compute_flow",
+    "make_flow_estimator",
+    "orthogonal_rows",
+    "prefix_causal_mask",
+    "split_prompt",
+]

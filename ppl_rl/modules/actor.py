@@ -97,11 +97,15 @@ class DiffusionPolicyConfig:
 
     def __post_init__(self) -> None:
         if self.state_dim < 1 or self.action_dim < 1:
-            raise ValueError(f"state_dim and action_dim must be >= 1, got {self.state_dim}, {self.action_dim}")
+            raise ValueError(
+                f"state_dim and action_dim must be >= 1, got {self.state_dim}, {self.action_dim}"
+            )
         if self.text_dim < 0:
             raise ValueError(f"text_dim must be >= 0, got {self.text_dim}")
         if not 1 <= self.n_action_steps <= self.horizon:
-            raise ValueError(f"need 1 <= n_action_steps <= horizon, got {self.n_action_steps}, {self.horizon}")
+            raise ValueError(
+                f"need 1 <= n_action_steps <= horizon, got {self.n_action_steps}, {self.horizon}"
+            )
         if self.n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
         if self.embed_dim % self.n_heads != 0:
@@ -255,7 +259,9 @@ class DiffusionPolicy(nn.Module):
         return torch.cat(tokens, dim=1)
 
     # ------------------------------------------------------------------ training
-    def compute_loss(self, batch: Mapping | TensorDictBase, prompt: Tensor | None = None) -> dict[str, Tensor]:
+    def compute_loss(
+        self, batch: Mapping | TensorDictBase, prompt: Tensor | None = None
+    ) -> dict[str, Tensor]:
         """Denoising loss on a batch of demonstration windows.
 
         Args:
@@ -269,7 +275,9 @@ class DiffusionPolicy(nn.Module):
         c = self.config
         action = _get(batch, ACTION, f"[B, {c.horizon}, {c.action_dim}]")
         if action.dim() != 3 or action.shape[1:] != (c.horizon, c.action_dim):
-            raise ValueError(f"{ACTION!r} must be [B, {c.horizon}, {c.action_dim}], got {tuple(action.shape)}")
+            raise ValueError(
+                f"{ACTION!r} must be [B, {c.horizon}, {c.action_dim}], got {tuple(action.shape)}"
+            )
         x0 = self.normalizer.normalize("action", action.to(self.device).float())
         cond = self.encode_obs(batch)
         b = x0.shape[0]
@@ -308,7 +316,10 @@ class DiffusionPolicy(nn.Module):
         scheduler = self.inference_scheduler
         cache = self.model.precompute_steps(self.model.encode_condition(cond, prompt), scheduler.timesteps)
         sample = torch.randn(
-            (cond.shape[0], c.horizon, c.action_dim), generator=generator, device=self.device, dtype=cond.dtype
+            (cond.shape[0], c.horizon, c.action_dim),
+            generator=generator,
+            device=self.device,
+            dtype=cond.dtype,
         )
         for t in scheduler.timesteps:
             model_out = self.model.denoise(sample, t, cache)
@@ -386,7 +397,8 @@ class DiffusionActor(TensorDictModuleBase):
         prompt = None
         if self.prompt_module is not None:
             td = self.prompt_module(td)
-            prompt = td.get(PROMPT)
+            # A prompt module may legitimately write no prompt (a skill learned without prompts).
+            prompt = td.get(PROMPT, None)
         elif self.use_prompt:
             prompt = td.get(PROMPT, None)
         return self.policy.predict_chunk(td, prompt=prompt, generator=self.generator)

@@ -32,7 +32,9 @@ class StateEncoder(nn.Module):
         super().__init__()
         hidden_dim = hidden_dim or 2 * embed_dim
         self.state_dim = state_dim
-        self.net = nn.Sequential(nn.Linear(state_dim, hidden_dim), nn.Mish(), nn.Linear(hidden_dim, embed_dim))
+        self.net = nn.Sequential(
+            nn.Linear(state_dim, hidden_dim), nn.Mish(), nn.Linear(hidden_dim, embed_dim)
+        )
 
     def forward(self, state_history: Tensor) -> Tensor:
         if state_history.dim() != 3 or state_history.shape[-1] != self.state_dim:
@@ -136,7 +138,9 @@ class TextProjection(nn.Module):
 
     def forward(self, text_embedding: Tensor) -> Tensor:
         if text_embedding.dim() != 2 or text_embedding.shape[-1] != self.text_dim:
-            raise ValueError(f"text embedding must be [B, {self.text_dim}], got {tuple(text_embedding.shape)}")
+            raise ValueError(
+                f"text embedding must be [B, {self.text_dim}], got {tuple(text_embedding.shape)}"
+            )
         # Parameter-free LayerNorm: text encoders differ widely in output scale (CLIP vs MiniLM),
         # normalising keeps the text token on the scale of the other condition tokens.
         return F.layer_norm(self.proj(text_embedding), (self.proj.out_features,))[:, None]

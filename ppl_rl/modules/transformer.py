@@ -370,7 +370,8 @@ class PromptDiT(nn.Module):
         tokens = self._step_token(t)  # [S, 1, D]
         per_layer = [layer.cross_attn.project_memory(tokens) for layer in self.layers]
         cache.step_kv = {
-            int(step): [(k[i : i + 1], v[i : i + 1]) for k, v in per_layer] for i, step in enumerate(t.tolist())
+            int(step): [(k[i : i + 1], v[i : i + 1]) for k, v in per_layer]
+            for i, step in enumerate(t.tolist())
         }
         return cache
 

@@ -6,7 +6,6 @@ import functools
 
 import pytest
 import torch
-from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from ppl_rl import keys
@@ -164,7 +163,7 @@ def test_lighting_schedule_changes_within_episode():
     env = make_env(skill="press_button", image_size=16, lighting="warm->cold->dark", seed=0)
     td = env.rollout(env.skill.horizon, break_when_any_done=False)
     first = td[keys.IMAGE][0].float().mean()
-    last = td["next", *keys.IMAGE][-1].float().mean()
+    last = td[("next", *keys.IMAGE)][-1].float().mean()
     assert last < 0.6 * first
     static = make_env(skill="press_button", image_size=16, lighting="warm", seed=0)
     td_s = static.rollout(3, break_when_any_done=False)
@@ -180,7 +179,7 @@ def test_collector_random_policy():
     batches = list(collector)
     collector.shutdown()
     assert len(batches) == 2
-    assert batches[0]["next", *keys.IMAGE].shape == (8, 3, 16, 16)
+    assert batches[0][("next", *keys.IMAGE)].shape == (8, 3, 16, 16)
     assert batches[0][keys.ACTION].abs().max() <= 1.0
 
 
@@ -204,6 +203,6 @@ def test_parallel_env_two_workers():
     try:
         td = penv.rollout(3)
         assert td.shape == (2, 3)
-        assert td["next", *keys.STATE].shape == (2, 3, STATE_DIM)
+        assert td[("next", *keys.STATE)].shape == (2, 3, STATE_DIM)
     finally:
         penv.close()

@@ -13,7 +13,12 @@ from ppl_rl.modules.normalize import Normalizer
 
 S, A, DT = 6, 4, 16
 STATS = {
-    STATE: {"min": -2 * torch.ones(S), "max": 2 * torch.ones(S), "mean": torch.zeros(S), "std": torch.ones(S)},
+    STATE: {
+        "min": -2 * torch.ones(S),
+        "max": 2 * torch.ones(S),
+        "mean": torch.zeros(S),
+        "std": torch.ones(S),
+    },
     ACTION: {"min": -torch.ones(A), "max": torch.ones(A), "mean": torch.zeros(A), "std": torch.ones(A)},
 }
 
@@ -32,8 +37,14 @@ def _obs(b: int) -> TensorDict:
 # ---------------------------------------------------------------- normaliser
 @pytest.mark.parametrize("mode", ["min_max", "mean_std"])
 def test_normalizer_round_trip(mode):
-    stats = {"x": {"min": torch.tensor([0.0, -3.0, 5.0]), "max": torch.tensor([2.0, 3.0, 5.0]),
-                       "mean": torch.tensor([1.0, 0.0, 5.0]), "std": torch.tensor([0.5, 2.0, 0.0])}}
+    stats = {
+        "x": {
+            "min": torch.tensor([0.0, -3.0, 5.0]),
+            "max": torch.tensor([2.0, 3.0, 5.0]),
+            "mean": torch.tensor([1.0, 0.0, 5.0]),
+            "std": torch.tensor([0.5, 2.0, 0.0]),
+        }
+    }
     norm = Normalizer({"x": mode}, {"x": [3]}, stats=stats)
     x = torch.randn(7, 3) + torch.tensor([1.0, 0.0, 5.0])
     assert torch.allclose(norm.unnormalize("x", norm.normalize("x", x)), x, atol=1e-4)
@@ -60,7 +71,9 @@ def test_normalizer_errors_and_state_dict():
 
 def test_encoders_shapes():
     assert StateEncoder(S, 32)(torch.randn(3, 2, S)).shape == (3, 2, 32)
-    assert ImageEncoder(32, groups=4, channels=(8, 8))(torch.randint(0, 255, (3, 2, 3, 32, 32), dtype=torch.uint8)).shape == (3, 2, 32)
+    assert ImageEncoder(32, groups=4, channels=(8, 8))(
+        torch.randint(0, 255, (3, 2, 3, 32, 32), dtype=torch.uint8)
+    ).shape == (3, 2, 32)
     assert TextProjection(DT, 32)(torch.randn(3, DT)).shape == (3, 1, 32)
     with pytest.raises(ValueError, match="state history"):
         StateEncoder(S, 32)(torch.randn(3, S))
@@ -72,7 +85,10 @@ def test_config_validation():
         DiffusionPolicyConfig(state_dim=S, action_dim=A, n_action_steps=17)
     with pytest.raises(ValueError, match="ffn"):
         DiffusionPolicyConfig(state_dim=S, action_dim=A, ffn="dense")
-    assert DiffusionPolicyConfig(state_dim=S, action_dim=A, text_dim=DT, image_shape=(3, 32, 32)).n_cond_tokens == 5
+    assert (
+        DiffusionPolicyConfig(state_dim=S, action_dim=A, text_dim=DT, image_shape=(3, 32, 32)).n_cond_tokens
+        == 5
+    )
 
 
 def test_predict_chunk_shapes_and_seeded_determinism():
@@ -245,3 +261,63 @@ def test_actor_with_scoped_prompt_pool_pipeline():
     reference = DiffusionActor(policy, seed=0)
     td_prompt = pipeline(td.clone())
     assert torch.equal(reference(td_prompt)[ACTION_CHUNK], out[ACTION_CHUNK])
+
+
+def test_actor_in_a_torchrl_rollout_replans_on_reset():
+    from torchrl.data import Bounded, Composite, Unbounded
+    from torchrl.envs import (
+        CatFrames,
+        Compose,
+        EnvBase,
+        InitTracker,
+        StepCounter,
+        TransformedEnv,
+        UnsqueezeTransform,
+    )
+
+    from ppl_rl.keys import DONE, OBSERVATION, REWARD, TERMINATED
+
+    class PointEnv(EnvBase):
+        def __init__(self):
+            super().__init__(batch_size=torch.Size([]))
+            self.observation_spec = Composite({STATE: Unbounded(shape=(S,))})
+            self.action_spec = Bounded(-1.0, 1.0, shape=(A,))
+            self.reward_spec = Unbounded(shape=(1,))
+
+        def _reset(self, td=None):
+            self.pos = torch.zeros(S)
+            return TensorDict({STATE: self.pos.clone()}, [])
+
+        def _step(self, td):
+            self.pos[:A] += 0.1 * td[ACTION]
+            return TensorDict(
+                {
+                    STATE: self.pos.clone(),
+                    REWARD: torch.zeros(1),
+                    DONE: torch.tensor([False]),
+                    TERMINATED: torch.tensor([False]),
+                },
+                [],
+            )
+
+        def _set_seed(self, seed):
+            pass
+
+    step_key = (OBSERVATION, "state_step")
+    env = TransformedEnv(
+        PointEnv(),
+        Compose(
+            InitTracker(),
+            UnsqueezeTransform(dim=-2, in_keys=[STATE], out_keys=[step_key]),
+            CatFrames(N=2, dim=-2, in_keys=[step_key], out_keys=[STATE_HISTORY]),
+            StepCounter(max_steps=10),
+        ),
+    )
+    policy = _policy(text_dim=0)
+    counter = _CountingPolicy(policy)
+    rollout = env.rollout(25, DiffusionActor(policy, seed=0), break_when_any_done=False)
+    assert rollout[ACTION].shape == (25, A) and rollout[ACTION_CHUNK].shape == (25, 16, A)
+    # Plans at steps 0 and 8, at the reset of step 10, then 18, and the reset of step 20.
+    assert len(counter.calls) == 5
+    assert torch.equal(rollout[ACTION][10], rollout[ACTION_CHUNK][10, 0])
+    assert torch.equal(rollout[ACTION][9], rollout[ACTION_CHUNK][9, 1])

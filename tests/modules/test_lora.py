@@ -11,8 +11,11 @@ from ppl_rl.modules.transformer import PromptDiT
 
 def _inputs():
     g = torch.Generator().manual_seed(1)
-    return (torch.randn(4, 16, 4, generator=g), torch.randint(0, 100, (4,), generator=g),
-            torch.randn(4, 3, 32, generator=g))
+    return (
+        torch.randn(4, 16, 4, generator=g),
+        torch.randint(0, 100, (4,), generator=g),
+        torch.randn(4, 3, 32, generator=g),
+    )
 
 
 def _train(model, lora, steps=5):

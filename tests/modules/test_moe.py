@@ -25,9 +25,9 @@ def test_output_is_weighted_sum_of_top_k_experts():
     assert out.shape == x.shape
     flat = x.reshape(-1, 16)
     idx, w, _ = moe.route(flat)
-    ref = torch.stack([
-        sum(w[n, j] * moe.experts[int(idx[n, j])](flat[n]) for j in range(2)) for n in range(flat.shape[0])
-    ])
+    ref = torch.stack(
+        [sum(w[n, j] * moe.experts[int(idx[n, j])](flat[n]) for j in range(2)) for n in range(flat.shape[0])]
+    )
     assert torch.allclose(out.reshape(-1, 16), ref, atol=1e-5)
 
 

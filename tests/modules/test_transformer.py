@@ -12,7 +12,9 @@ A, T, TC, D, L = 4, 16, 3, 32, 2
 
 
 def _dit(**kw) -> PromptDiT:
-    return PromptDiT(action_dim=A, horizon=T, n_cond_tokens=TC, embed_dim=D, n_layers=L, n_heads=4, **kw).eval()
+    return PromptDiT(
+        action_dim=A, horizon=T, n_cond_tokens=TC, embed_dim=D, n_layers=L, n_heads=4, **kw
+    ).eval()
 
 
 def _inputs(b: int = 3):

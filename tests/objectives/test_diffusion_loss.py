@@ -14,8 +14,10 @@ from ppl_rl.modules.actor import DiffusionPolicy
 from ppl_rl.objectives import DiffusionLoss
 
 S, A, DT, D, L, LP = 6, 4, 16, 32, 2, 8
-STATS = {STATE: {"min": -3 * torch.ones(S), "max": 3 * torch.ones(S)},
-         ACTION: {"min": -torch.ones(A), "max": torch.ones(A)}}
+STATS = {
+    STATE: {"min": -3 * torch.ones(S), "max": 3 * torch.ones(S)},
+    ACTION: {"min": -torch.ones(A), "max": torch.ones(A)},
+}
 
 
 def _policy(**kw) -> DiffusionPolicy:
@@ -26,12 +28,15 @@ def _policy(**kw) -> DiffusionPolicy:
 
 def _batch(b: int = 8) -> TensorDict:
     g = torch.Generator().manual_seed(0)
-    return TensorDict({
-        STATE_HISTORY: torch.randn(b, 2, S, generator=g),
-        TEXT_EMBEDDING: torch.randn(b, DT, generator=g),
-        ACTION: torch.rand(b, 16, A, generator=g) * 2 - 1,
-        PROMPT_QUERY: torch.randn(b, 8, generator=g),
-    }, [b])
+    return TensorDict(
+        {
+            STATE_HISTORY: torch.randn(b, 2, S, generator=g),
+            TEXT_EMBEDDING: torch.randn(b, DT, generator=g),
+            ACTION: torch.rand(b, 16, A, generator=g) * 2 - 1,
+            PROMPT_QUERY: torch.randn(b, 8, generator=g),
+        },
+        [b],
+    )
 
 
 class _FakePool(torch.nn.Module):
