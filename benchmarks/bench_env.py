@@ -34,6 +34,18 @@ def _rollout_rate(env, steps: int) -> float:
     return td.shape[0] / (time.perf_counter() - t0)
 
 
+def _step_rate(env, steps: int) -> float:
+    """``env.step`` alone (no rollout bookkeeping, fixed action), resetting at episode ends."""
+    td = env.reset()
+    td.set("action", torch.zeros(env.action_dim))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        out = env.step(td)
+        if out["next", "done"].item():
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
 def _render_rates(env, bare: mujoco.Renderer, frame: np.ndarray, n: int) -> tuple[float, float]:
     t0 = time.perf_counter()
     for _ in range(n):
@@ -65,11 +77,12 @@ def main() -> None:
     env.rollout(50), env_nr.rollout(50)  # warm-up
     # The machine is shared: settings are interleaved in rounds and the best round is kept for
     # each, so that every figure is measured under the same (least) interference.
-    best = {"render": 0.0, "norender": 0.0, "bare": 0.0, "env_render": 0.0, "ratio": 0.0, "physics": 0.0}
+    best = {"render": 0.0, "norender": 0.0, "step_render": 0.0, "bare": 0.0, "env_render": 0.0, "ratio": 0.0, "physics": 0.0}
     action = np.zeros(4)
     for _ in range(args.rounds):
         best["render"] = max(best["render"], _rollout_rate(env, args.steps))
         best["norender"] = max(best["norender"], _rollout_rate(env_nr, args.steps))
+        best["step_render"] = max(best["step_render"], _step_rate(env, args.steps))
         env.reset()
         r_bare, r_env = _render_rates(env, bare, frame, args.renders)
         best["bare"], best["env_render"] = max(best["bare"], r_bare), max(best["env_render"], r_env)
@@ -84,6 +97,7 @@ def main() -> None:
           f"(control {1 / (env.n_substeps * env.sim.model.opt.timestep):.0f} Hz), "
           f"best of {args.rounds} rounds, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"env steps/s, render {args.size}px (rollout)  : {best['render']:8.0f}   (goal >= 1000)")
+    print(f"env steps/s, render {args.size}px (env.step)  : {best['step_render']:8.0f}")
     print(f"env steps/s, render=False (rollout)     : {best['norender']:8.0f}")
     print(f"sim control steps/s (physics only)      : {best['physics']:8.0f}")
     print(f"bare mujoco.Renderer renders/s          : {best['bare']:8.0f}")

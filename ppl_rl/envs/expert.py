@@ -24,7 +24,8 @@ class ScriptedExpert:
     phase's minimum duration is over) or the phase times out.
 
     Args:
-        env: the :class:`~ppl_rl.envs.tabletop.TabletopEnv` whose simulator it reads.
+        env: the :class:`~ppl_rl.envs.tabletop.TabletopEnv` whose simulator it reads, or a
+            ``TransformedEnv`` around one (the base env is used).
         seed: seed of the expert's own randomness (waypoints and noise). Defaults to 0.
         noise: standard deviation of the action noise, in action units. Defaults to 0.1.
 
@@ -37,8 +38,15 @@ class ScriptedExpert:
     """
 
     def __init__(self, env: TabletopEnv, seed: int = 0, noise: float = 0.1) -> None:
+        given = env
+        # A TransformedEnv (e.g. with InitTracker/StepCounter) wraps the simulator env.
+        while not isinstance(env, TabletopEnv) and hasattr(env, "base_env"):
+            env = env.base_env
         if not isinstance(env, TabletopEnv):
-            raise TypeError(f"ScriptedExpert needs a TabletopEnv, got {type(env).__name__}.")
+            raise TypeError(
+                f"ScriptedExpert needs a TabletopEnv (or a TransformedEnv around one), got "
+                f"{type(given).__name__}."
+            )
         if noise < 0:
             raise ValueError(f"noise must be >= 0, got {noise}.")
         self.env = env

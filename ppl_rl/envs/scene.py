@@ -50,6 +50,7 @@ BUTTON_TOP_Z = 0.05
 BUTTON_TRAVEL = 0.014
 #: Gripper: finger half opening range, workspace box of the tool centre point (TCP).
 FINGER_MAX = 0.05
+FINGER_HALF_X = 0.015  # half depth of a finger pad along x
 WORKSPACE_LOW = (-0.28, -0.40, 0.012)
 WORKSPACE_HIGH = (0.45, 0.40, 0.35)
 GRIPPER_HOME = (-0.17, 0.0, 0.2)
@@ -109,13 +110,13 @@ _SCENE_XML = """
         <joint name="finger_left" type="slide" axis="0 1 0" range="0 {fmax}" damping="60"
                armature="0.2"/>
         <geom name="finger_left" class="finger" type="box" pos="0 0.009 0.028"
-              size="0.015 0.009 0.04"/>
+              size="{fhx} 0.009 0.04"/>
       </body>
       <body name="finger_right" pos="0 0 0" gravcomp="1">
         <joint name="finger_right" type="slide" axis="0 -1 0" range="0 {fmax}" damping="60"
                armature="0.2"/>
         <geom name="finger_right" class="finger" type="box" pos="0 -0.009 0.028"
-              size="0.015 0.009 0.04"/>
+              size="{fhx} 0.009 0.04"/>
       </body>
     </body>
 
@@ -235,6 +236,7 @@ def scene_xml(timestep: float = 0.005, offscreen_size: int = 128) -> str:
         ry=rng[1],
         rz=rng[2],
         fmax=FINGER_MAX,
+        fhx=FINGER_HALF_X,
         cube=CUBE_HALF,
         cube_z=CUBE_HALF,
         mug_r=MUG_RADIUS,

@@ -292,7 +292,6 @@ def _plan_close_drawer(sim: TabletopSim, rng: np.random.Generator) -> list[Phase
     push_z = rng.uniform(0.04, 0.05)
     standoff = rng.uniform(0.035, 0.05)
     bar_closed = scene.DRAWER_FRONT_X - scene.DRAWER_HANDLE_OFFSET
-    finger_half_x = 0.012
 
     def over(s: TabletopSim) -> np.ndarray:
         h = s.drawer_handle()
@@ -303,8 +302,10 @@ def _plan_close_drawer(sim: TabletopSim, rng: np.random.Generator) -> list[Phase
         return np.array([h[0] - standoff, h[1] + jy, push_z])
 
     def pushed(s: TabletopSim) -> np.ndarray:
-        # A little past the closed position so the drawer reaches its stop.
-        return np.array([bar_closed - 0.006 - finger_half_x + 0.01, s.drawer_handle()[1] + jy, push_z])
+        # Fingers against the bar's front face (bar half depth 6 mm) when the drawer is shut, plus
+        # 1 cm further so the drawer reaches its stop.
+        x = bar_closed - 0.006 - scene.FINGER_HALF_X + 0.01
+        return np.array([x, s.drawer_handle()[1] + jy, push_z])
 
     return [
         Phase("reach", over, CLOSE, tol=0.01, max_steps=40),

@@ -163,6 +163,30 @@ class LifelongExperiment:
             chunk = actor(self._probes[skill].clone())[keys.ACTION_CHUNK]
         return hashlib.sha256(chunk.contiguous().numpy().tobytes()).hexdigest()
 
+    def _record_prompt_weights(self) -> dict[str, list[list[float]]]:
+        """Pool weights ``alpha`` at every step of one seeded episode per skill (``open`` mode).
+
+        The paper's weight-response figure: with a text-flow query, skills that share motions
+        respond alike even when their instructions differ.
+        """
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        s, cfg = self.strategy, self.cfg
+        out = {}
+        for skill in self.pretrain_skills + self.lifelong_skills:
+            sid = self.skill_ids[skill]
+            env = make_policy_env(cfg, skill, with_flow=self._needs_flow())
+            try:
+                env.set_seed(cfg.eval.seed + sid)
+                policy = s.eval_policy(self.text, skill, sid, mode="open", seed=0)
+                with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                    td = env.rollout(self.suite.skill(skill).horizon, policy, break_when_any_done=True)
+                    _, weights = s.pool.compute(s.query(td)[keys.PROMPT_QUERY])
+            finally:
+                env.close()
+            out[skill] = weights.tolist()
+        return out
+
     def _needs_flow(self) -> bool:
         q = getattr(self.strategy, "query", None)
         return bool(q is not None and q.uses_flow)
@@ -341,6 +365,9 @@ class LifelongExperiment:
                     info["replay_bytes"] = int(sum(r.nbytes() for r in replay))
                 stage_info.append(info)
 
+        if s.uses_prompts and s.lifelong:
+            if not self.run.is_done("prompt_weights"):
+                self.run.mark_done("prompt_weights", self._record_prompt_weights())
         results = self._results(pre_eval, stage_info, stage_evals, time.perf_counter() - t_start)
         self._write_outputs(results)
         return results
@@ -405,10 +432,16 @@ class LifelongExperiment:
     def _write_outputs(self, results: dict) -> None:
         from ppl_rl import plotting
         from ppl_rl.results import results_to_markdown, write_results
+        from ppl_rl.rundir import atomic_write_json, atomic_write_text
 
         path = self.path / "results.json"
         write_results(path, results)
-        (self.path / "results.md").write_text(results_to_markdown([results]))
+        atomic_write_text(self.path / "results.md", results_to_markdown([results]))
+        if self.run.is_done("prompt_weights"):
+            weights = self.run.payload("prompt_weights")
+            atomic_write_json(self.path / "prompt_weights.json", weights)
+            plotting.plot_prompt_weights(weights, None, self.path / "prompt_weights.png",
+                                         labels=(f"{results['method']} ({self.strategy.query.query_type} query)", ""))
         for mode, lr in results["lifelong"].items():
             fm = lr["full_matrix"]
             plotting.plot_success_matrix(fm["values"], fm["rows"], fm["cols"],

@@ -193,8 +193,9 @@ class LoRAStrategy(Strategy):
                 m.enable_adapters(enabled)
 
     def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+        self.modules.requires_grad_(False)  # encoders too, not only the transformer
         self._enable_adapters(True)
-        self.lora.add_adapter(skill)  # freezes everything but the new adapter
+        self.lora.add_adapter(skill)  # only the new adapter trains
         self._training_skill = skill
         params = list(self.lora.adapter_parameters(skill).values())
         return [{"params": params, "lr": self.cfg.train.lr_prompt}]

@@ -90,6 +90,17 @@ def test_expert_succeeds(skill):
         assert not td["next", keys.SUCCESS][:-1].any()
 
 
+def test_expert_through_transformed_env():
+    from torchrl.envs import InitTracker, StepCounter, TransformedEnv
+
+    env = TransformedEnv(make_env(skill="press_button", render=False, seed=0), StepCounter())
+    env.append_transform(InitTracker())
+    td = env.rollout(env.base_env.skill.horizon, policy=make_expert(env, seed=0))
+    assert td["next", keys.SUCCESS][-1].item()
+    with pytest.raises(TypeError, match="TabletopEnv"):
+        make_expert(object())
+
+
 def test_random_policy_does_not_succeed_and_truncates():
     env = make_env(skill="open_drawer", render=False, seed=0)
     td = env.rollout(1000, break_when_any_done=True)

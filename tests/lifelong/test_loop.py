@@ -84,6 +84,7 @@ def test_baseline_smoke_end_to_end(workdir):
     assert set(results["lifelong"]) == {"open"}
     # Task-specific adapters leave earlier skills untouched as well.
     assert results["lifelong"]["open"]["bwt"]["mean"] == 0.0
+    _check_digests(results, "open", expect_equal=True)
 
 
 def test_finished_run_is_returned_not_recomputed(ppl_results, workdir):
@@ -105,7 +106,10 @@ def test_run_folder_of_another_config_is_refused(ppl_results, workdir):
 def test_killed_run_resumes_to_identical_results(ppl_results, workdir):
     run_dir = workdir / "ppl_killed"
     args = [*SMOKE, "method=ppl", f"run_dir={run_dir}", "quiet=true"]
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    # Same thread count as this process: CPU reductions (and so the bits) depend on it.
+    import torch
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS=str(torch.get_num_threads()))
     proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "ppl_continual.py"), *args], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     state = run_dir / "state.json"
@@ -157,3 +161,21 @@ def test_unknown_names_list_the_valid_ones(workdir):
     cfg = load_config([*SMOKE, "data.lifelong_skills=[grasp_bananas]", f"run_dir={workdir / 'bad'}"])
     with pytest.raises((KeyError, ValueError), match="grasp_banana"):
         LifelongExperiment(cfg, progress=False)
+
+
+def _check_digests(results: dict, mode: str, expect_equal: bool) -> None:
+    """Every old skill's action digest against the one it had when it was learned."""
+    learned = {sk: r["action_digest"] for sk, r in results["pretrain"]["per_skill"].items()}
+    same = []
+    for k, stage in enumerate(results["stages"][1:]):
+        for sk, r in results["lifelong"][mode]["per_stage"][k].items():
+            same.append(r["action_digest"] == learned[sk])
+        learned[stage["skills"][0]] = stage["action_digest"]
+    assert same, "no old skill was evaluated"
+    assert all(same) if expect_equal else not all(same)
+
+
+def test_scoped_ppl_acts_bit_identically_on_old_skills(ppl_results):
+    _check_digests(ppl_results, "scoped", expect_equal=True)
+    # In open mode the new components take part for old skills too: their actions change.
+    _check_digests(ppl_results, "open", expect_equal=False)
