@@ -14,11 +14,11 @@ bars and, when both PPL query variants ran, the prompt-weight figure (text vs te
 
 from __future__ import annotations
 
-import _common  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-
 import json
 import sys
 from pathlib import Path
+
+import _common  # first: sets MUJOCO_GL before mujoco is imported
 
 
 def main(argv: list[str] | None = None) -> Path:

@@ -191,6 +191,16 @@ class LifelongExperiment:
         q = getattr(self.strategy, "query", None)
         return bool(q is not None and q.uses_flow)
 
+    @property
+    def _learn_mode(self) -> str:
+        """Mode of the evaluations made while a skill is learned (FWT checkpoints, digests).
+
+        ``scoped`` for prompt methods: a skill is registered with the pool when its stage starts,
+        so its scope is every component and the later ``scoped`` evaluations of that skill repeat
+        the very same arithmetic (BWT exactly 0). Other methods have one mode, ``open``.
+        """
+        return "scoped" if self.strategy.uses_prompts else "open"
+
     def _modes(self) -> list[str]:
         return list(self.cfg.prompt.modes) if self.strategy.uses_prompts else ["open"]
 
@@ -241,7 +251,7 @@ class LifelongExperiment:
                                       "loss": loss.detach().item()}
             if eval_skill is not None:
                 with ema.average_parameters(s.modules):
-                    res = self._evaluate(eval_skill, "open")
+                    res = self._evaluate(eval_skill, self._learn_mode)
                     if res.success_rate > best[0]:
                         best = (res.success_rate, seg)
                         self.run.save_checkpoint(f"{name}_best", {"modules": s.modules.state_dict()})
@@ -317,7 +327,7 @@ class LifelongExperiment:
         if self.run.is_done("pretrain/eval"):
             pre_eval = self.run.payload("pretrain/eval")
         else:
-            pre_eval = {sk: self._eval_entry(sk, "open") for sk in self.pretrain_skills}
+            pre_eval = {sk: self._eval_entry(sk, self._learn_mode) for sk in self.pretrain_skills}
             self.run.mark_done("pretrain/eval", pre_eval)
         stage_info.append({"stage": 0, "name": "pretrain", "skills": self.pretrain_skills,
                            "trainable_parameters": params_pre, "train_s": phase["train_s"]})
@@ -335,6 +345,7 @@ class LifelongExperiment:
                 name = f"stage{k}"
                 torch.manual_seed(phase_seed(cfg.seed, k))
                 groups = s.setup_stage(k, skill, sid)
+                s.register_skill(skill, sid)
                 n_params = s.trainable_parameters()
                 current = self._dataset(skill)
                 if self.run.has_checkpoint(f"{name}_final"):
@@ -344,10 +355,9 @@ class LifelongExperiment:
                     sampler = s.train_data(k, skill, current, replay)
                     torch.manual_seed(phase_seed(cfg.seed, k, salt=1))
                     phase = self._train_phase(name, groups, sampler, cfg.train.lifelong_steps, skill)
-                    phase["action_digest"] = self._action_digest(skill, "open")
+                    phase["action_digest"] = self._action_digest(skill, self._learn_mode)
                     self.run.save_checkpoint(f"{name}_final", {"modules": s.modules.state_dict()})
                     self.run.mark_done(f"{name}/train", phase)
-                s.register_skill(skill, sid)
                 if cfg.method == "er":
                     replay.append(make_replay_subset(current, cfg.baseline.er_episodes_per_skill, seed=cfg.seed))
                 if self.run.is_done(f"{name}/eval"):

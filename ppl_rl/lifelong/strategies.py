@@ -100,7 +100,11 @@ class Strategy:
         raise NotImplementedError(f"method {self.name!r} has no lifelong stage")
 
     def register_skill(self, skill: str, skill_id: int) -> None:
-        """Record that ``skill`` is learned (called when its stage, or pre-training, ends)."""
+        """Record that ``skill`` is learned with the current structure.
+
+        Called after pre-training for the pre-training skills, and right after :meth:`setup_stage`
+        for a lifelong skill (its prompt scope is then every component, the new ones included).
+        """
 
     # ------------------------------------------------------------------ training
     def train_data(self, stage: int, skill: str, current: Any, earlier: Sequence[Any]) -> Any:
@@ -199,10 +203,6 @@ class LoRAStrategy(Strategy):
         self._training_skill = skill
         params = list(self.lora.adapter_parameters(skill).values())
         return [{"params": params, "lr": self.cfg.train.lr_prompt}]
-
-    def register_skill(self, skill: str, skill_id: int) -> None:
-        if skill == self._training_skill:
-            self._training_skill = None
 
     def eval_policy(self, text_module, skill, skill_id, mode="open", seed=None):
         if skill in self.lora.adapters:

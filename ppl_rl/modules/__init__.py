@@ -10,7 +10,13 @@ from __future__ import annotations
 
 from ppl_rl.modules.actor import EMA, DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
 from ppl_rl.modules.attention import CrossAttention, PrefixSelfAttention, prefix_causal_mask
-from ppl_rl.modules.flow import FLOW_BACKENDS, OpticalFlowTransform, RaftFlow, compute_flow, make_flow_estimator
+from ppl_rl.modules.flow import (
+    FLOW_BACKENDS,
+    OpticalFlowTransform,
+    RaftFlow,
+    compute_flow,
+    make_flow_estimator,
+)
 from ppl_rl.modules.lora import TaskLoRA
 from ppl_rl.modules.moe import MoEFeedForward
 from ppl_rl.modules.prompt_pool import POOL_MODES, PrimitivePromptPool, orthogonal_rows, split_prompt
@@ -19,23 +25,23 @@ from ppl_rl.modules.text import TEXT_ENCODERS, TextEmbedding
 from ppl_rl.modules.transformer import PromptDiT
 
 __all__ = [
+    "EMA",
+    "FLOW_BACKENDS",
+    "POOL_MODES",
+    "QUERY_TYPES",
+    "TEXT_ENCODERS",
     "CrossAttention",
     "DiffusionActor",
     "DiffusionPolicy",
     "DiffusionPolicyConfig",
-    "EMA",
-    "FLOW_BACKENDS",
     "FlowEncoder",
     "MoEFeedForward",
     "MotionAwareQuery",
     "OpticalFlowTransform",
-    "POOL_MODES",
     "PrefixSelfAttention",
     "PrimitivePromptPool",
     "PromptDiT",
-    "QUERY_TYPES",
     "RaftFlow",
-    "TEXT_ENCODERS",
     "TaskLoRA",
     "TextEmbedding",
     "compute_flow",

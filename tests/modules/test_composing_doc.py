@@ -9,7 +9,7 @@ DOC = Path(__file__).resolve().parents[2] / "docs" / "COMPOSING.md"
 
 
 def test_composing_example_runs_and_trains_the_pool(capsys):
-    code = re.search(r"```python\n(.*?)```", DOC.read_text(), re.S).group(1)
+    code = re.search(r"```python\n(.*?)```", DOC.read_text(), re.DOTALL).group(1)
     namespace: dict = {}
     exec(compile(code, str(DOC), "exec"), namespace)
     assert "torch.Size([20, 6])" in capsys.readouterr().out
