@@ -120,7 +120,8 @@ class LifelongExperiment:
         return self.datasets[skill]
 
     # ------------------------------------------------------------------ evaluation
-    def _evaluate(self, skill: str, mode: str, episodes: int | None = None, lighting: str | None = None):
+    def _evaluate(self, skill: str, mode: str, episodes: int | None = None, lighting: str | None = None,
+                  tag: str = "eval"):
         from ppl_rl.evaluation import evaluate_policy
 
         cfg = self.cfg
@@ -130,14 +131,17 @@ class LifelongExperiment:
         policy = self.strategy.eval_policy(self.text, skill, sid, mode=mode, seed=None)
         env = make_policy_env(cfg, skill, lighting=lighting, with_flow=self._needs_flow())
         try:
-            return evaluate_policy(policy, env, episodes or cfg.eval.episodes, seed=cfg.eval.seed, skill=sid,
-                                   progress=self.progress, desc=f"eval {skill} ({mode})")
+            n = episodes or cfg.eval.episodes
+            videos = min(cfg.eval.videos, n)
+            return evaluate_policy(policy, env, n, seed=cfg.eval.seed, skill=sid, progress=self.progress,
+                                   desc=f"eval {skill} ({mode})", n_video=videos,
+                                   video_dir=self.path / "videos" / tag / mode if videos else None)
         finally:
             env.close()
 
-    def _eval_entry(self, skill: str, mode: str) -> dict:
+    def _eval_entry(self, skill: str, mode: str, tag: str) -> dict:
         """Evaluation of ``skill`` as a results entry, with the policy's action digest."""
-        entry = self._evaluate(skill, mode).to_dict()
+        entry = self._evaluate(skill, mode, tag=tag).to_dict()
         entry["action_digest"] = self._action_digest(skill, mode)
         return entry
 
@@ -251,7 +255,7 @@ class LifelongExperiment:
                                       "loss": loss.detach().item()}
             if eval_skill is not None:
                 with ema.average_parameters(s.modules):
-                    res = self._evaluate(eval_skill, self._learn_mode)
+                    res = self._evaluate(eval_skill, self._learn_mode, tag=f"{name}_seg{seg}")
                     if res.success_rate > best[0]:
                         best = (res.success_rate, seg)
                         self.run.save_checkpoint(f"{name}_best", {"modules": s.modules.state_dict()})
@@ -327,7 +331,7 @@ class LifelongExperiment:
         if self.run.is_done("pretrain/eval"):
             pre_eval = self.run.payload("pretrain/eval")
         else:
-            pre_eval = {sk: self._eval_entry(sk, self._learn_mode) for sk in self.pretrain_skills}
+            pre_eval = {sk: self._eval_entry(sk, self._learn_mode, "pretrain") for sk in self.pretrain_skills}
             self.run.mark_done("pretrain/eval", pre_eval)
         stage_info.append({"stage": 0, "name": "pretrain", "skills": self.pretrain_skills,
                            "trainable_parameters": params_pre, "train_s": phase["train_s"]})
@@ -364,7 +368,7 @@ class LifelongExperiment:
                     ev = self.run.payload(f"{name}/eval")
                 else:
                     earlier = self.pretrain_skills + self.lifelong_skills[: k - 1]
-                    ev = {m: {sk: self._eval_entry(sk, m) for sk in earlier} for m in self._modes()}
+                    ev = {m: {sk: self._eval_entry(sk, m, name) for sk in earlier} for m in self._modes()}
                     self.run.mark_done(f"{name}/eval", ev)
                 stage_evals.append(ev)
                 info = {"stage": k, "name": name, "skills": [skill], "trainable_parameters": n_params,
@@ -452,6 +456,15 @@ class LifelongExperiment:
             atomic_write_json(self.path / "prompt_weights.json", weights)
             plotting.plot_prompt_weights(weights, None, self.path / "prompt_weights.png",
                                          labels=(f"{results['method']} ({self.strategy.query.query_type} query)", ""))
+        life = results["stages"][1:]
+        if life:
+            steps = results["config"]["train"]["lifelong_steps"]
+            n = max(len(life[0]["checkpoints"]), 1)
+            curves = {st["skills"][0]: ([round(steps * (j + 1) / n) for j in range(len(st["checkpoints"]))],
+                                        [c["success_rate"] for c in st["checkpoints"]]) for st in life}
+            plotting.plot_learning_curves(curves, self.path / "learning_curves.png",
+                                          title=f"{results['method']}: FWT checkpoints ({steps} steps per skill)")
+            plotting.plot_transfer_bars([results], self.path / "transfer_bars.png")
         for mode, lr in results["lifelong"].items():
             fm = lr["full_matrix"]
             plotting.plot_success_matrix(fm["values"], fm["rows"], fm["cols"],

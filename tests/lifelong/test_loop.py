@@ -54,6 +54,11 @@ def test_ppl_smoke_results_follow_schema(ppl_results, workdir):
     assert (workdir / "ppl" / "results.md").read_text().count("|") > 4
     assert set(ppl_results["lifelong"]) == {"scoped", "open"}
     assert (workdir / "ppl" / "success_matrix_scoped.png").stat().st_size > 1000
+    weights = json.loads((workdir / "ppl" / "prompt_weights.json").read_text())
+    m_total = ppl_results["structure"]["components"]
+    assert set(weights) == set(ppl_results["skills"]["pretrain"] + ppl_results["skills"]["lifelong"])
+    assert all(len(w[0]) == m_total for w in weights.values())
+    assert (workdir / "ppl" / "prompt_weights.png").stat().st_size > 1000
     n_life = len(ppl_results["skills"]["lifelong"])
     assert len(ppl_results["stages"]) == 1 + n_life
 
@@ -77,9 +82,12 @@ def test_ppl_lifelong_trains_only_new_components(ppl_results):
 
 
 def test_baseline_smoke_end_to_end(workdir):
-    cfg = load_config([*SMOKE, "method=lora", f"run_dir={workdir / 'lora'}"])
+    cfg = load_config([*SMOKE, "method=lora", "eval.videos=1", f"run_dir={workdir / 'lora'}"])
     results = run_experiment(cfg, progress=False)
     validate_results(results)
+    assert list((workdir / "lora" / "videos" / "pretrain" / "open").glob("*.mp4"))
+    for png in ("learning_curves.png", "transfer_bars.png", "success_matrix_open.png"):
+        assert (workdir / "lora" / png).stat().st_size > 1000
     assert results["method"] == "lora"
     assert set(results["lifelong"]) == {"open"}
     # Task-specific adapters leave earlier skills untouched as well.
