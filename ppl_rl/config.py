@@ -94,9 +94,9 @@ class BaselineConfig:
 
 @dataclass
 class TrainConfig:
-    batch_size: int = 64
-    pretrain_steps: int = 3000
-    lifelong_steps: int = 1000
+    batch_size: int = 32
+    pretrain_steps: int = 2000
+    lifelong_steps: int = 600
     lr_backbone: float = 1e-4
     lr_prompt: float = 1e-3
     weight_decay: float = 1e-6
@@ -109,7 +109,7 @@ class EvalConfig:
     episodes: int = 20
     seed: int = 100_000
     #: FWT checkpoints per lifelong stage (evaluated on the stage's skill).
-    checkpoints_per_stage: int = 4
+    checkpoints_per_stage: int = 2
     videos: int = 0
 
 
@@ -134,6 +134,10 @@ class Config:
 
 
 #: Profile overrides, applied over the dataclass defaults (which are the ``default`` profile).
+#: ``default`` is sized to finish in about half an hour on a 2-core CPU: one training step of the
+#: 4-layer, width-128 transformer at batch 64 measured 250-430 ms here, so batch 32, 2000
+#: pre-training and 600 steps per new skill, and FWT checkpoints at half and end of each stage.
+#: ``full`` follows DESIGN.md (batch 64, FWT checkpoints every quarter, 50 episodes).
 PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
     "smoke": {
         "env": {"image_size": 32},
@@ -153,15 +157,15 @@ PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
     "default": {},
     "full": {
         "data": {"pretrain_episodes": 200, "lifelong_episodes": 50},
-        "train": {"pretrain_steps": 20000, "lifelong_steps": 5000},
-        "eval": {"episodes": 50},
+        "train": {"batch_size": 64, "pretrain_steps": 20000, "lifelong_steps": 5000},
+        "eval": {"episodes": 50, "checkpoints_per_stage": 4},
     },
     "gpu": {
         "device": "cuda",
         "data": {"pretrain_episodes": 200, "lifelong_episodes": 50},
         "policy": {"n_layers": 8, "d_model": 256, "n_heads": 8},
         "train": {"batch_size": 256, "pretrain_steps": 50000, "lifelong_steps": 10000},
-        "eval": {"episodes": 50},
+        "eval": {"episodes": 50, "checkpoints_per_stage": 4},
     },
 }
 

@@ -87,6 +87,7 @@ class LifelongExperiment:
         self.strategy: Strategy | None = None
         self.datasets: dict[str, Any] = {}
         self._probes: dict[str, Any] = {}
+        self._eval_cache: dict[tuple, dict] = {}
 
     # ------------------------------------------------------------------ data
     def _ensure_demos(self) -> None:
@@ -140,10 +141,42 @@ class LifelongExperiment:
             env.close()
 
     def _eval_entry(self, skill: str, mode: str, tag: str) -> dict:
-        """Evaluation of ``skill`` as a results entry, with the policy's action digest."""
-        entry = self._evaluate(skill, mode, tag=tag).to_dict()
-        entry["action_digest"] = self._action_digest(skill, mode)
+        """Evaluation of ``skill`` as a results entry, with the policy's fingerprint and digest.
+
+        When a policy with the same fingerprint (every tensor it computes with, bit for bit, and
+        the same arithmetic) was already evaluated on the same seeded episodes, its result is
+        reused and the entry says so (``reused_from``): the evaluation would repeat it exactly.
+        """
+        cfg = self.cfg
+        fp = self.strategy.fingerprint(skill, self.skill_ids[skill], mode)
+        key = (skill, fp, cfg.eval.episodes, cfg.eval.seed)
+        if key in self._eval_cache:
+            entry = dict(self._eval_cache[key])
+            entry["reused_from"] = entry.get("reused_from", entry["tag"])
+        else:
+            entry = self._evaluate(skill, mode, tag=tag).to_dict()
+        entry.update(skill=skill, mode=mode, tag=tag, fingerprint=fp,
+                     action_digest=self._action_digest(skill, mode))
+        self._eval_cache.setdefault(key, entry)
         return entry
+
+    def _rebuild_eval_cache(self) -> None:
+        """Refills the evaluation cache from the journal of a resumed run."""
+
+        def walk(obj):
+            if isinstance(obj, dict):
+                if "fingerprint" in obj and "skill" in obj:
+                    key = (obj["skill"], obj["fingerprint"], self.cfg.eval.episodes, self.cfg.eval.seed)
+                    self._eval_cache.setdefault(key, obj)
+                else:
+                    for v in obj.values():
+                        walk(v)
+            elif isinstance(obj, list):
+                for v in obj:
+                    walk(v)
+
+        for step in self.run.done_steps():
+            walk(self.run.payload(step))
 
     def _action_digest(self, skill: str, mode: str) -> str:
         """sha256 of the action chunks the policy predicts for fixed demo windows of ``skill``.
@@ -255,12 +288,12 @@ class LifelongExperiment:
                                       "loss": loss.detach().item()}
             if eval_skill is not None:
                 with ema.average_parameters(s.modules):
-                    res = self._evaluate(eval_skill, self._learn_mode, tag=f"{name}_seg{seg}")
-                    if res.success_rate > best[0]:
-                        best = (res.success_rate, seg)
+                    res = self._eval_entry(eval_skill, self._learn_mode, tag=f"{name}_seg{seg}")
+                    if res["success_rate"] > best[0]:
+                        best = (res["success_rate"], seg)
                         self.run.save_checkpoint(f"{name}_best", {"modules": s.modules.state_dict()})
-                record["eval"] = res.to_dict()
-                self.logger.log_scalar(f"eval/{name}/{eval_skill}", res.success_rate, step=bounds[seg][1])
+                record["eval"] = res
+                self.logger.log_scalar(f"eval/{name}/{eval_skill}", res["success_rate"], step=bounds[seg][1])
             history.append(record)
             self.logger.log_scalar(f"time/{name}/segment_s", record["train_s"], step=bounds[seg][1])
             self.run.save_checkpoint(last, {
@@ -301,6 +334,7 @@ class LifelongExperiment:
         t_start = time.perf_counter()
         torch.manual_seed(cfg.seed)
         self.text = make_text_encoder(cfg)
+        self._rebuild_eval_cache()
         if not self.run.is_done("demos"):
             self._ensure_demos()
         pre_ds = [self._dataset(sk) for sk in self.pretrain_skills]
@@ -359,7 +393,11 @@ class LifelongExperiment:
                     sampler = s.train_data(k, skill, current, replay)
                     torch.manual_seed(phase_seed(cfg.seed, k, salt=1))
                     phase = self._train_phase(name, groups, sampler, cfg.train.lifelong_steps, skill)
+                    best_eval = phase["history"][phase["best_segment"]]["eval"]
                     phase["action_digest"] = self._action_digest(skill, self._learn_mode)
+                    if best_eval["fingerprint"] != s.fingerprint(skill, sid, self._learn_mode):
+                        raise RuntimeError(f"{name}: the kept weights are not those of the best checkpoint "
+                                           f"(segment {phase['best_segment']})")
                     self.run.save_checkpoint(f"{name}_final", {"modules": s.modules.state_dict()})
                     self.run.mark_done(f"{name}/train", phase)
                 if cfg.method == "er":

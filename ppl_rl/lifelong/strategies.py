@@ -20,9 +20,11 @@ method                         pre-training         new skill            sees ol
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from typing import Any
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
@@ -139,6 +141,24 @@ class Strategy:
         """Structural facts for results (components, adapters)."""
         return {}
 
+    def fingerprint(self, skill: str, skill_id: int, mode: str = "open") -> str:
+        """sha256 of every tensor the policy of ``skill`` computes with (and how).
+
+        Two equal fingerprints mean the evaluated function is the same to the last bit, so a
+        seeded evaluation of it gives the same result: the stage loop then reuses the earlier
+        evaluation instead of running it again (and says so in the results).
+        """
+        h = hashlib.sha256(f"{self.name}|{mode}".encode())
+        for name, value in self._fingerprint_tensors(skill, skill_id, mode):
+            h.update(name.encode())
+            h.update(value.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+        return h.hexdigest()
+
+    def _fingerprint_tensors(self, skill: str, skill_id: int, mode: str):
+        for name, value in self.modules.state_dict().items():
+            if isinstance(value, torch.Tensor):
+                yield name, value
+
 
 class MoEStrategy(Strategy):
     """Multi-task diffusion transformer whose feed-forwards are top-k routed experts."""
@@ -215,6 +235,14 @@ class LoRAStrategy(Strategy):
 
     def structure(self) -> dict[str, Any]:
         return {"adapters": list(self.lora.adapters)}
+
+    def _fingerprint_tensors(self, skill: str, skill_id: int, mode: str):
+        # A skill's policy reads the backbone and its own adapter only (none for pre-training skills).
+        for name, value in super()._fingerprint_tensors(skill, skill_id, mode):
+            if "lora_" not in name or name.split(".")[-2] == skill:
+                # peft renames a wrapped layer's weight `<layer>.base_layer.weight`; a disabled
+                # wrapper computes exactly the base layer, so the name must not matter.
+                yield name.replace(".base_layer.", "."), value
 
 
 class PPLStrategy(Strategy):
@@ -295,6 +323,24 @@ class PPLStrategy(Strategy):
     def structure(self) -> dict[str, Any]:
         return {"components": self.pool.num_components, "chunks": self.pool.chunk_sizes,
                 "pool_active": self.pool_active}
+
+    def _fingerprint_tensors(self, skill: str, skill_id: int, mode: str):
+        uses_pool = self.pool_active and (mode == "open" or int(skill_id) in self.pool.skills)
+        n_chunks = len(self.pool.chunk_sizes)
+        if uses_pool and mode == "scoped":
+            # Chunks beyond the skill's scope take no part in its prompt.
+            scope, total, n_chunks = self.pool.scope(int(skill_id)), 0, 0
+            for size in self.pool.chunk_sizes:
+                if total + size > scope:
+                    break
+                total, n_chunks = total + size, n_chunks + 1
+        for name, value in super()._fingerprint_tensors(skill, skill_id, mode):
+            if name.startswith(("pool.", "query.")):
+                if not uses_pool or name.endswith("_extra_state"):
+                    continue
+                if name.startswith("pool.") and int(name.rsplit(".", 1)[-1]) >= n_chunks:
+                    continue
+            yield name, value
 
 
 class PPLTextStrategy(PPLStrategy):

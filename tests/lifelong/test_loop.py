@@ -185,5 +185,11 @@ def _check_digests(results: dict, mode: str, expect_equal: bool) -> None:
 
 def test_scoped_ppl_acts_bit_identically_on_old_skills(ppl_results):
     _check_digests(ppl_results, "scoped", expect_equal=True)
+    # Bit-identical policies (same fingerprint) reuse their earlier evaluation, and say so;
+    # open mode changed the old skills' prompts, so they were evaluated again.
+    for stage in ppl_results["lifelong"]["scoped"]["per_stage"]:
+        assert all(r["reused_from"] for r in stage.values())
+    for stage in ppl_results["lifelong"]["open"]["per_stage"]:
+        assert not any("reused_from" in r for r in stage.values())
     # In open mode the new components take part for old skills too: their actions change.
     _check_digests(ppl_results, "open", expect_equal=False)
