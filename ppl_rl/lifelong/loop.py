@@ -322,7 +322,7 @@ class LifelongExperiment:
 
         A finished run (``results.json`` present) is not recomputed: its results are returned.
         """
-        from ppl_rl.data.dataset import MultiSkillDataset, compute_stats, make_replay_subset
+        from ppl_rl.data.dataset import MultiSkillDataset, make_replay_subset
         from ppl_rl.results import load_results
 
         if stop_after not in (None, "pretrain"):
@@ -338,13 +338,7 @@ class LifelongExperiment:
         if not self.run.is_done("demos"):
             self._ensure_demos()
         pre_ds = [self._dataset(sk) for sk in self.pretrain_skills]
-        stats = compute_stats(pre_ds)
-        adim = pre_ds[0].action_dim
-        # Actions are bounded by the env's action spec: normalise with those bounds (not the
-        # pre-training data's range), so that later skills' actions are never out of range.
-        stats[keys.ACTION] = dict(stats[keys.ACTION], min=-torch.ones(adim), max=torch.ones(adim))
-        self.strategy = make_strategy(cfg, pre_ds[0].state_dim, adim, self.text.embed_dim, stats)
-        s = self.strategy
+        s = self._build_strategy(pre_ds)
         stage_info: list[dict] = []
 
         # --- pre-training
@@ -423,6 +417,61 @@ class LifelongExperiment:
         results = self._results(pre_eval, stage_info, stage_evals, time.perf_counter() - t_start)
         self._write_outputs(results)
         return results
+
+    def _build_strategy(self, pre_ds: list) -> Strategy:
+        from ppl_rl.data.dataset import compute_stats
+
+        stats = compute_stats(pre_ds)
+        adim = pre_ds[0].action_dim
+        # Actions are bounded by the env's action spec: normalise with those bounds (not the
+        # pre-training data's range), so that later skills' actions are never out of range.
+        stats[keys.ACTION] = dict(stats[keys.ACTION], min=-torch.ones(adim), max=torch.ones(adim))
+        self.strategy = make_strategy(self.cfg, pre_ds[0].state_dim, adim, self.text.embed_dim, stats)
+        return self.strategy
+
+    def restore(self) -> tuple[Strategy, list[str]]:
+        """Rebuilds the run's policy as it stands after its last finished phase.
+
+        Returns:
+            The strategy (weights loaded, structure replayed) and the skills learned so far.
+
+        Raises:
+            FileNotFoundError: the run has not finished pre-training.
+        """
+        cfg = self.cfg
+        if not self.run.has_checkpoint("pretrain_final"):
+            raise FileNotFoundError(f"{self.path} has no finished pre-training (checkpoints/pretrain_final.pt)")
+        torch.manual_seed(cfg.seed)
+        self.text = make_text_encoder(cfg)
+        s = self._build_strategy([self._dataset(sk) for sk in self.pretrain_skills])
+        s.setup_pretrain()
+        s.modules.load_state_dict(self.run.load_checkpoint("pretrain_final")["modules"])
+        learned = list(self.pretrain_skills)
+        for sk in learned:
+            s.register_skill(sk, self.skill_ids[sk])
+        for k, skill in enumerate(self.lifelong_skills if s.lifelong else [], start=1):
+            if not self.run.has_checkpoint(f"stage{k}_final"):
+                break
+            s.setup_stage(k, skill, self.skill_ids[skill])
+            s.register_skill(skill, self.skill_ids[skill])
+            s.modules.load_state_dict(self.run.load_checkpoint(f"stage{k}_final")["modules"])
+            learned.append(skill)
+        s.modules.eval()
+        return s, learned
+
+    def evaluate_lighting(self, lightings: list[str], episodes: int | None = None) -> dict:
+        """Success of the run's latest policy on every learned skill under each lighting.
+
+        Returns ``{mode: {lighting: {skill: EvalResult dict}}}`` (prompt methods: each mode).
+        """
+        _, learned = self.restore()
+        out: dict[str, dict] = {}
+        for mode in self._modes():
+            out[mode] = {}
+            for light in lightings:
+                out[mode][light] = {sk: self._evaluate(sk, mode, episodes=episodes, lighting=light,
+                                                       tag=f"lighting_{light}").to_dict() for sk in learned}
+        return out
 
     # ------------------------------------------------------------------ results
     def _results(self, pre_eval: dict, stage_info: list[dict], stage_evals: list[dict], wall_s: float) -> dict:

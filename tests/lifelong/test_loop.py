@@ -148,7 +148,8 @@ def test_corrupt_checkpoint_is_named_and_results_kept(ppl_results, workdir):
 
     run_dir = workdir / "ppl"
     ck = next(run_dir.rglob("stage1_final*.pt"))
-    data = bytearray(ck.read_bytes())
+    original = ck.read_bytes()
+    data = bytearray(original)
     data[len(data) // 2] ^= 0xFF
     ck.write_bytes(bytes(data))
     (run_dir / "results.json").rename(run_dir / "results.keep.json")
@@ -158,6 +159,7 @@ def test_corrupt_checkpoint_is_named_and_results_kept(ppl_results, workdir):
             run_experiment(cfg, progress=False)
     finally:
         (run_dir / "results.keep.json").rename(run_dir / "results.json")
+        ck.write_bytes(original)
     assert load_results(run_dir / "results.json")["method"] == "ppl"
 
 
@@ -193,3 +195,19 @@ def test_scoped_ppl_acts_bit_identically_on_old_skills(ppl_results):
         assert not any("reused_from" in r for r in stage.values())
     # In open mode the new components take part for old skills too: their actions change.
     _check_digests(ppl_results, "open", expect_equal=False)
+
+
+def test_lighting_evaluation_of_a_finished_run(ppl_results, workdir):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import eval_lighting
+
+    args = [*SMOKE, "method=ppl", f"run_dir={workdir / 'ppl'}", "lightings=[dark,warm->cold]", "episodes=1",
+            "quiet=true"]
+    out = eval_lighting.main(args)
+    assert set(out) == {"scoped", "open"}
+    learned = ppl_results["skills"]["pretrain"] + ppl_results["skills"]["lifelong"]
+    assert set(out["scoped"]["dark"]) == set(learned)
+    saved = json.loads((workdir / "ppl" / "lighting.json").read_text())
+    assert saved["lightings"] == ["dark", "warm->cold"]
+    with pytest.raises(SystemExit, match="overwrite_lighting"):
+        eval_lighting.main(args)

@@ -1,0 +1,54 @@
+"""Lighting robustness of a trained run: every learned skill under static and scheduled lighting.
+
+Usage (the same overrides as the run, plus the lightings)::
+
+    python recipes/eval_lighting.py method=ppl run_dir=runs/default/ppl_seed0
+    python recipes/eval_lighting.py method=ppl_text run_dir=runs/study/ppl_text_seed0 \\
+        lightings=[warm,cold,dark,warm->cold,warm->cold->dark] episodes=20
+
+Writes ``<run_dir>/lighting.json`` (refusing to replace an existing one unless
+``overwrite_lighting=true``) and prints a table: rows are skills, columns the lightings
+(L1 = ``warm``, L2 = ``warm->cold``, L3 = ``warm->cold->dark`` are the in-episode schedules).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import _common  # first: sets MUJOCO_GL before mujoco is imported
+
+DEFAULT_LIGHTINGS = ["warm", "cold", "dark", "warm->cold", "warm->cold->dark"]
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from omegaconf import OmegaConf
+
+    from ppl_rl.lifelong.loop import LifelongExperiment
+    from ppl_rl.rundir import atomic_write_json
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    own = {"lightings", "episodes", "overwrite_lighting"}
+    extra = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in own])
+    cfg, flags = _common.parse_args([a for a in argv if a.split("=", 1)[0] not in own])
+    lightings = list(extra.get("lightings", DEFAULT_LIGHTINGS))
+    exp = LifelongExperiment(cfg, resume=True, progress=not flags["quiet"])
+    target = exp.path / "lighting.json"
+    if target.exists() and not extra.get("overwrite_lighting", False):
+        raise SystemExit(f"{target} exists; pass overwrite_lighting=true to replace it")
+    results = exp.evaluate_lighting(lightings, episodes=extra.get("episodes", None))
+    atomic_write_json(target, {"method": cfg.method, "lightings": lightings, "results": results})
+    for mode, by_light in results.items():
+        skills = list(next(iter(by_light.values())))
+        print(f"\n{cfg.method} ({mode})\n| skill | " + " | ".join(lightings) + " |")
+        print("|---|" + "---:|" * len(lightings))
+        for sk in skills + ["mean"]:
+            if sk == "mean":
+                cells = [sum(r["success_rate"] for r in by_light[li].values()) / len(skills) for li in lightings]
+            else:
+                cells = [by_light[li][sk]["success_rate"] for li in lightings]
+            print(f"| {sk} | " + " | ".join(f"{c:.2f}" for c in cells) + " |")
+    return results
+
+
+if __name__ == "__main__":
+    main()
