@@ -429,8 +429,11 @@ class LifelongExperiment:
         self.strategy = make_strategy(self.cfg, pre_ds[0].state_dim, adim, self.text.embed_dim, stats)
         return self.strategy
 
-    def restore(self) -> tuple[Strategy, list[str]]:
+    def restore(self, upto_stage: int | None = None) -> tuple[Strategy, list[str]]:
         """Rebuilds the run's policy as it stands after its last finished phase.
+
+        Args:
+            upto_stage: stop after this lifelong stage (0: after pre-training); ``None``: the last.
 
         Returns:
             The strategy (weights loaded, structure replayed) and the skills learned so far.
@@ -450,7 +453,7 @@ class LifelongExperiment:
         for sk in learned:
             s.register_skill(sk, self.skill_ids[sk])
         for k, skill in enumerate(self.lifelong_skills if s.lifelong else [], start=1):
-            if not self.run.has_checkpoint(f"stage{k}_final"):
+            if not self.run.has_checkpoint(f"stage{k}_final") or (upto_stage is not None and k > upto_stage):
                 break
             s.setup_stage(k, skill, self.skill_ids[skill])
             s.register_skill(skill, self.skill_ids[skill])
