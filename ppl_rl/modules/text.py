@@ -66,35 +66,34 @@ def _check_tokenizer(tokenizer: Any, source: str) -> None:
         )
 
 
-class _ClipText(nn.Module):
-    """CLIP text tower: pooled output of the end-of-text token."""
+class _HFText(nn.Module):
+    """A transformers text model and its tokenizer; subclasses choose the pooling."""
 
     def __init__(self, model: Any, tokenizer: Any, max_length: int) -> None:
         super().__init__()
         self.model, self.tokenizer, self.max_length = model, tokenizer, max_length
         self.dim = model.config.hidden_size
 
-    def forward(self, texts: list[str]) -> torch.Tensor:
+    def _tokenize(self, texts: list[str]):
         device = next(self.model.parameters()).device
-        enc = self.tokenizer(
+        return self.tokenizer(
             texts, padding=True, truncation=True, max_length=self.max_length, return_tensors="pt"
         ).to(device)
+
+
+class _ClipText(_HFText):
+    """CLIP text tower: pooled output of the end-of-text token."""
+
+    def forward(self, texts: list[str]) -> torch.Tensor:
+        enc = self._tokenize(texts)
         return self.model(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"]).pooler_output
 
 
-class _MeanPooledText(nn.Module):
+class _MeanPooledText(_HFText):
     """Sentence-transformers style encoder: masked mean of the token states, L2-normalised."""
 
-    def __init__(self, model: Any, tokenizer: Any, max_length: int) -> None:
-        super().__init__()
-        self.model, self.tokenizer, self.max_length = model, tokenizer, max_length
-        self.dim = model.config.hidden_size
-
     def forward(self, texts: list[str]) -> torch.Tensor:
-        device = next(self.model.parameters()).device
-        enc = self.tokenizer(
-            texts, padding=True, truncation=True, max_length=self.max_length, return_tensors="pt"
-        ).to(device)
+        enc = self._tokenize(texts)
         hidden = self.model(**enc).last_hidden_state
         mask = enc["attention_mask"].unsqueeze(-1).to(hidden.dtype)
         pooled = (hidden * mask).sum(1) / mask.sum(1).clamp_min(1e-9)
