@@ -101,6 +101,11 @@ class TrainConfig:
     #: mean pre-training success was 0.33 with 1e-3 against 0.08 with 1e-4 (20 episodes per skill).
     lr_backbone: float = 1e-3
     lr_prompt: float = 1e-3
+    #: Learning rate of every parameter a lifelong stage trains, for every method (the whole
+    #: backbone for ``sequential``/``er``, the new adapter for ``lora``, the new components for
+    #: PPL). ``None``: the backbone's parameters at ``lr_backbone``, prompts and adapters at
+    #: ``lr_prompt``.
+    lr_lifelong: float | None = None
     weight_decay: float = 1e-6
     warmup_steps: int = 100
     grad_clip: float = 1.0
@@ -120,6 +125,10 @@ class Config:
     method: str = "ppl"
     profile: str = "default"
     run_dir: str | None = None
+    #: A run folder whose finished pre-training this run starts from instead of pre-training
+    #: again (a sweep over lifelong settings, or methods that share a pre-training: ``multitask``,
+    #: ``sequential``, ``er`` and ``lora``). Every setting that pre-training depends on must match.
+    pretrain_from: str | None = None
     logger: str = "none"
     wandb_mode: str = "offline"
     device: str = "cpu"

@@ -100,12 +100,12 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
-def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten_config(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in d.items():
         key = f"{prefix}.{k}" if prefix else str(k)
         if isinstance(v, Mapping) and v:
-            out.update(_flatten(v, key))
+            out.update(flatten_config(v, key))
         else:
             out[key] = v
     return out
@@ -120,8 +120,8 @@ def config_diff(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     Keys of nested dicts are joined with dots; a key present on one side only shows ``<missing>``
     on the other. Both sides are compared after a JSON round trip, so tuples equal lists.
     """
-    a = _flatten(json.loads(json.dumps(old, default=str)))
-    b = _flatten(json.loads(json.dumps(new, default=str)))
+    a = flatten_config(json.loads(json.dumps(old, default=str)))
+    b = flatten_config(json.loads(json.dumps(new, default=str)))
     lines = []
     for key in sorted(set(a) | set(b)):
         va, vb = a.get(key, _MISSING), b.get(key, _MISSING)

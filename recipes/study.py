@@ -8,7 +8,10 @@ Usage::
 Every (method, seed) is an ordinary resumable run folder ``<out>/<method>_seed<seed>``; a run
 that finished is read back, not recomputed, so the study can be stopped and restarted at will.
 Extra ``key=value`` overrides (``train.lifelong_steps=500``, ``prompt.m_pre=10``...) apply to every
-run. At the end the script writes ``<out>/RESULTS.md`` (mean and spread over seeds), the FWT/BWT
+run. Methods that pre-train alike (``multitask``, ``sequential``, ``er``, ``lora``; or one method under
+different lifelong settings) share one pre-training per seed: a run starts from the finished
+pre-training of ``<dir>/<method>_seed<seed>`` for a method of its family, searched in ``out`` and in
+``pretrain_dirs=[...]`` (``share_pretraining=false`` turns this off). At the end the script writes ``<out>/RESULTS.md`` (mean and spread over seeds), the FWT/BWT
 bars and, when both PPL query variants ran, the prompt-weight figure (text vs text-flow).
 """
 
@@ -28,17 +31,23 @@ def main(argv: list[str] | None = None) -> Path:
     from ppl_rl.study import write_study_report
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    study_keys = {"methods", "seeds", "out", "tag"}
+    study_keys = {"methods", "seeds", "out", "tag", "pretrain_dirs", "share_pretraining"}
     study = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in study_keys])
     rest = [a for a in argv if a.split("=", 1)[0] not in study_keys]
     methods = list(study.get("methods", ["multitask", "moe", "sequential", "er", "lora", "ppl"]))
     seeds = [int(s) for s in study.get("seeds", [0])]
     out = Path(study.get("out", "runs/study"))
+    share = bool(study.get("share_pretraining", True))
+    search = [out, *[Path(d) for d in study.get("pretrain_dirs", [])]]
     runs = []
     for method in methods:
         for seed in seeds:
-            cfg, flags = _common.parse_args([*rest, f"method={method}", f"seed={seed}",
-                                             f"run_dir={out / f'{method}_seed{seed}'}"])
+            run_dir = out / f"{method}_seed{seed}"
+            extra = []
+            source = _pretraining_source(run_dir, method, seed, search) if share else None
+            if source is not None:
+                extra.append(f"pretrain_from={source}")
+            cfg, flags = _common.parse_args([*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}", *extra])
             exp = LifelongExperiment(cfg, resume=flags["resume"], overwrite=flags["overwrite"],
                                      progress=not flags["quiet"])
             runs.append(exp.run_all())
@@ -48,6 +57,27 @@ def main(argv: list[str] | None = None) -> Path:
     (out / "runs.json").write_text(json.dumps([str(out / f"{r['method']}_seed{r['config']['seed']}")
                                                for r in runs], indent=1))
     return report
+
+
+def _pretraining_source(run_dir: Path, method: str, seed: int, search: list[Path]) -> Path | None:
+    """A finished run to take the pre-training of ``run_dir`` from, or ``None``.
+
+    A run folder that exists keeps the choice it was created with (its ``config.json``), so a
+    restarted study resumes every run with the configuration it began with.
+    """
+    from ppl_rl.lifelong.loop import PRETRAIN_FAMILY
+
+    if (run_dir / "config.json").exists():
+        value = json.loads((run_dir / "config.json").read_text()).get("pretrain_from")
+        return Path(value) if value else None
+    family = PRETRAIN_FAMILY.get(method, method)
+    kin = [method] + [m for m, f in PRETRAIN_FAMILY.items() if f == family and m != method]
+    for folder in search:
+        for m in kin:
+            candidate = folder / f"{m}_seed{seed}"
+            if candidate != run_dir and (candidate / "checkpoints" / "pretrain_final.pt").exists():
+                return candidate
+    return None
 
 
 if __name__ == "__main__":

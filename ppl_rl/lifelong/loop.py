@@ -44,6 +44,29 @@ def phase_seed(seed: int, phase: int, salt: int = 0) -> int:
     return (seed * 1_000_003 + phase * 7_919 + salt) % (2**63)
 
 
+#: Methods whose pre-training is the same computation (same modules, loss and parameters).
+PRETRAIN_FAMILY = {"multitask": "multitask", "sequential": "multitask", "er": "multitask", "lora": "multitask"}
+#: Settings that only lifelong stages read (or that name the run): they may differ between a
+#: run and the run whose pre-training it copies (``pretrain_from``).
+LIFELONG_ONLY_KEYS = (
+    "method", "profile", "run_dir", "pretrain_from", "logger", "wandb_mode",
+    "data.lifelong_episodes", "data.lifelong_skills",
+    "prompt.m_new", "prompt.modes",
+    "baseline.lora_rank", "baseline.er_episodes_per_skill", "baseline.er_replay_fraction",
+    "train.lifelong_steps", "train.lr_lifelong",
+    "eval.videos",
+)
+
+
+def pretraining_settings(config: dict) -> dict:
+    """The settings a run's pre-training depends on, flattened, with its pre-training family."""
+    from ppl_rl.rundir import flatten_config
+
+    flat = {k: v for k, v in flatten_config(config).items() if k not in LIFELONG_ONLY_KEYS}
+    flat["pretraining"] = PRETRAIN_FAMILY.get(config.get("method"), config.get("method"))
+    return flat
+
+
 def default_run_dir(cfg: Config) -> Path:
     return Path("runs") / f"{cfg.method}_{cfg.profile}_seed{cfg.seed}"
 
@@ -345,6 +368,8 @@ class LifelongExperiment:
         torch.manual_seed(phase_seed(cfg.seed, 0))
         groups = s.setup_pretrain()
         params_pre = s.trainable_parameters()
+        if not self.run.has_checkpoint("pretrain_final") and cfg.pretrain_from:
+            self._copy_pretraining(Path(cfg.pretrain_from))
         if self.run.has_checkpoint("pretrain_final"):
             s.modules.load_state_dict(self.run.load_checkpoint("pretrain_final")["modules"])
             phase = self.run.payload("pretrain/train")
@@ -363,6 +388,8 @@ class LifelongExperiment:
             self.run.mark_done("pretrain/eval", pre_eval)
         stage_info.append({"stage": 0, "name": "pretrain", "skills": self.pretrain_skills,
                            "trainable_parameters": params_pre, "train_s": phase["train_s"]})
+        if phase.get("copied_from"):
+            stage_info[0]["copied_from"] = phase["copied_from"]
 
         # --- lifelong stages
         stage_evals: list[dict] = []
@@ -417,6 +444,40 @@ class LifelongExperiment:
         results = self._results(pre_eval, stage_info, stage_evals, time.perf_counter() - t_start)
         self._write_outputs(results)
         return results
+
+    def _copy_pretraining(self, source: Path) -> None:
+        """Takes the finished pre-training of the run folder ``source`` as this run's own.
+
+        Allowed when the two runs pre-train the same way: the same pre-training family of
+        methods (:data:`PRETRAIN_FAMILY`) and equal values of every setting outside
+        :data:`LIFELONG_ONLY_KEYS`. The checkpoint is verified (sha256) and copied, with the
+        journal entry of its training (its ``train_s`` counts as this run's pre-training cost);
+        the pre-training skills are evaluated again by this run.
+
+        Raises:
+            FileNotFoundError: ``source`` is not a run folder with a finished pre-training.
+            ValueError: the runs pre-train differently; the message lists the differing keys.
+        """
+        import json
+
+        from ppl_rl.rundir import CONFIG_FILE, RunDir, config_diff
+
+        cfg_file = source / CONFIG_FILE
+        if not cfg_file.exists():
+            raise FileNotFoundError(f"pretrain_from={source}: no run folder there (missing {cfg_file})")
+        theirs = json.loads(cfg_file.read_text())
+        diff = config_diff(pretraining_settings(theirs), pretraining_settings(to_dict(self.cfg)))
+        if diff:
+            raise ValueError(f"pretrain_from={source} pre-trains differently from this run "
+                             "(key: theirs -> ours):\n  " + "\n  ".join(diff))
+        src = RunDir(source, theirs, resume=True)
+        if not (src.has_checkpoint("pretrain_final") and src.is_done("pretrain/train")):
+            raise FileNotFoundError(f"pretrain_from={source}: its pre-training has not finished "
+                                    "(no checkpoints/pretrain_final.pt)")
+        ck = src.load_checkpoint("pretrain_final")
+        self.run.save_checkpoint("pretrain_final", ck)
+        self.run.mark_done("pretrain/train", {**src.payload("pretrain/train"), "copied_from": str(source)})
+        log.info("pre-training copied from %s", source)
 
     def _build_strategy(self, pre_ds: list) -> Strategy:
         from ppl_rl.data.dataset import compute_stats

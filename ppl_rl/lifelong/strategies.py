@@ -93,6 +93,11 @@ class Strategy:
         self.modules.requires_grad_(True)
         return [{"params": list(self.policy.parameters()), "lr": self.cfg.train.lr_backbone}]
 
+    def lifelong_lr(self, default: float) -> float:
+        """Learning rate of the parameters a lifelong stage trains (``train.lr_lifelong`` if set)."""
+        lr = self.cfg.train.lr_lifelong
+        return default if lr is None else float(lr)
+
     def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
         """Prepare lifelong stage ``stage`` (1-based) learning ``skill``; returns parameter groups.
 
@@ -174,7 +179,10 @@ class SequentialStrategy(Strategy):
     lifelong = True
 
     def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
-        return self.setup_pretrain()
+        groups = self.setup_pretrain()
+        for g in groups:
+            g["lr"] = self.lifelong_lr(g["lr"])
+        return groups
 
 
 class ERStrategy(SequentialStrategy):
@@ -222,7 +230,7 @@ class LoRAStrategy(Strategy):
         self.lora.add_adapter(skill)  # only the new adapter trains
         self._training_skill = skill
         params = list(self.lora.adapter_parameters(skill).values())
-        return [{"params": params, "lr": self.cfg.train.lr_prompt}]
+        return [{"params": params, "lr": self.lifelong_lr(self.cfg.train.lr_prompt)}]
 
     def eval_policy(self, text_module, skill, skill_id, mode="open", seed=None):
         if skill in self.lora.adapters:
@@ -307,10 +315,11 @@ class PPLStrategy(Strategy):
             self.pool_active = True
         self.pool.freeze_old()
         params = [p for p in self.pool.parameters() if p.requires_grad]
-        groups = [{"params": params, "lr": self.cfg.train.lr_prompt}]
+        lr = self.lifelong_lr(self.cfg.train.lr_prompt)
+        groups = [{"params": params, "lr": lr}]
         q = [p for p in self.query.parameters() if p.requires_grad]
         if q:
-            groups.append({"params": q, "lr": self.cfg.train.lr_prompt})
+            groups.append({"params": q, "lr": lr})
         return groups
 
     def register_skill(self, skill: str, skill_id: int) -> None:

@@ -111,6 +111,31 @@ def test_run_folder_of_another_config_is_refused(ppl_results, workdir):
         LifelongExperiment(cfg, progress=False)
 
 
+def test_pretraining_copied_from_another_run(ppl_results, workdir):
+    # A lifelong-only setting may differ; the copied pre-training acts exactly as the original.
+    cfg = load_config([*SMOKE, "method=ppl", "train.lr_lifelong=5e-3", f"pretrain_from={workdir / 'ppl'}",
+                       f"run_dir={workdir / 'ppl_copy'}"])
+    copied = run_experiment(cfg, progress=False, stop_after="pretrain")
+    assert copied["stages"][0]["copied_from"] == str(workdir / "ppl")
+    assert copied["stages"][0]["train_s"] == ppl_results["stages"][0]["train_s"]
+    for skill, entry in copied["pretrain"]["per_skill"].items():
+        original = ppl_results["pretrain"]["per_skill"][skill]
+        assert entry["action_digest"] == original["action_digest"]
+        assert entry["successes"] == original["successes"]
+
+
+@pytest.mark.parametrize(("override", "key"), [("seed=1", "seed"), ("method=ppl_text", "pretraining"),
+                                                ("train.pretrain_steps=41", "train.pretrain_steps")])
+def test_pretraining_of_another_kind_is_not_copied(ppl_results, workdir, override, key):
+    cfg = load_config([*SMOKE, "method=ppl", override, f"pretrain_from={workdir / 'ppl'}",
+                       f"run_dir={workdir / ('refused_' + key)}"])
+    with pytest.raises(ValueError, match=f"pre-trains differently(.|\n)*{key}"):
+        run_experiment(cfg, progress=False, stop_after="pretrain")
+    cfg = load_config([*SMOKE, f"pretrain_from={workdir / 'nowhere'}", f"run_dir={workdir / 'refused_missing'}"])
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        run_experiment(cfg, progress=False, stop_after="pretrain")
+
+
 def test_killed_run_resumes_to_identical_results(ppl_results, workdir):
     run_dir = workdir / "ppl_killed"
     args = [*SMOKE, "method=ppl", f"run_dir={run_dir}", "quiet=true"]

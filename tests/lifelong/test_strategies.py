@@ -139,3 +139,16 @@ def test_full_ppl_policy_runs_in_a_collector_on_the_tabletop_env():
 def test_unknown_method_lists_the_valid_ones():
     with pytest.raises(ValueError, match="valid: multitask, moe"):
         load_config(["method=ewc"])
+
+
+@pytest.mark.parametrize("method", ["sequential", "er", "lora", "ppl", "ppl_text", "ppl_no_pretrain_prompts"])
+def test_lifelong_learning_rate_applies_to_what_a_new_skill_trains(method):
+    cfg, s = _strategy(method)
+    pre = {id(p): g["lr"] for g in s.setup_pretrain() for p in g["params"]}
+    default = s.setup_stage(1, "grasp_banana", 4)
+    expected = cfg.train.lr_backbone if method in ("sequential", "er") else cfg.train.lr_prompt
+    assert {g["lr"] for g in default} == {expected}
+    cfg2 = load_config(["profile=smoke", f"method={method}", "train.lr_lifelong=0.0123"])
+    s2 = make_strategy(cfg2, S, A, DT, _stats())
+    assert {g["lr"] for g in s2.setup_pretrain()} == set(pre.values())  # pre-training unchanged
+    assert {g["lr"] for g in s2.setup_stage(1, "grasp_banana", 4)} == {0.0123}
