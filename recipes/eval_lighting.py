@@ -5,8 +5,11 @@ Usage (the same overrides as the run, plus the lightings)::
     python recipes/eval_lighting.py method=ppl run_dir=runs/default/ppl_seed0
     python recipes/eval_lighting.py method=ppl_text run_dir=runs/study/ppl_text_seed0 \\
         lightings=[warm,cold,dark,warm->cold,warm->cold->dark] episodes=20
+    # the pre-trained policy on the pre-training skills, prompt mode scoped only, own file name
+    python recipes/eval_lighting.py method=ppl run_dir=runs/study/ppl_seed0 upto_stage=0 \\
+        skills=[grasp_cube,open_drawer] modes=[scoped] out=lighting_pretrain.json
 
-Writes ``<run_dir>/lighting.json`` (refusing to replace an existing one unless
+Writes ``<run_dir>/lighting.json`` (or ``out=<name>``; refusing to replace an existing one unless
 ``overwrite_lighting=true``) and prints a table: rows are skills, columns the lightings
 (L1 = ``warm``, L2 = ``warm->cold``, L3 = ``warm->cold->dark`` are the in-episode schedules).
 """
@@ -27,16 +30,25 @@ def main(argv: list[str] | None = None) -> dict:
     from ppl_rl.rundir import atomic_write_json
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    own = {"lightings", "episodes", "overwrite_lighting"}
+    own = {"lightings", "episodes", "overwrite_lighting", "upto_stage", "skills", "modes", "out"}
     extra = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in own])
     cfg, flags = _common.parse_args([a for a in argv if a.split("=", 1)[0] not in own])
     lightings = list(extra.get("lightings", DEFAULT_LIGHTINGS))
     exp = LifelongExperiment(cfg, resume=True, progress=not flags["quiet"])
-    target = exp.path / "lighting.json"
+    target = exp.path / str(extra.get("out", "lighting.json"))
     if target.exists() and not extra.get("overwrite_lighting", False):
         raise SystemExit(f"{target} exists; pass overwrite_lighting=true to replace it")
-    results = exp.evaluate_lighting(lightings, episodes=extra.get("episodes", None))
-    atomic_write_json(target, {"method": cfg.method, "lightings": lightings, "results": results})
+    upto = extra.get("upto_stage", None)
+    skills = list(extra.get("skills", [])) or None
+    modes = list(extra.get("modes", [])) or None
+    try:
+        results = exp.evaluate_lighting(lightings, episodes=extra.get("episodes", None), upto_stage=upto,
+                                        skills=skills, modes=modes)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
+    atomic_write_json(target, {"method": cfg.method, "lightings": lightings, "upto_stage": upto,
+                               "episodes": extra.get("episodes", None) or cfg.eval.episodes,
+                               "results": results})
     for mode, by_light in results.items():
         skills = list(next(iter(by_light.values())))
         print(f"\n{cfg.method} ({mode})\n| skill | " + " | ".join(lightings) + " |")

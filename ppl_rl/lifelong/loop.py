@@ -523,14 +523,32 @@ class LifelongExperiment:
         s.modules.eval()
         return s, learned
 
-    def evaluate_lighting(self, lightings: list[str], episodes: int | None = None) -> dict:
-        """Success of the run's latest policy on every learned skill under each lighting.
+    def evaluate_lighting(self, lightings: list[str], episodes: int | None = None, upto_stage: int | None = None,
+                          skills: list[str] | None = None, modes: list[str] | None = None) -> dict:
+        """Success of the run's policy on learned skills under each lighting.
 
-        Returns ``{mode: {lighting: {skill: EvalResult dict}}}`` (prompt methods: each mode).
+        Args:
+            lightings: lighting presets or schedules (``"warm->cold"``).
+            episodes: episodes per skill and lighting (default ``eval.episodes``).
+            upto_stage: the policy after this lifelong stage (0: the pre-trained policy);
+                ``None``: the latest.
+            skills: a subset of the learned skills (default: all of them).
+            modes: prompt modes (default: the run's; ``open`` for methods without prompts).
+
+        Returns ``{mode: {lighting: {skill: EvalResult dict}}}``.
         """
-        _, learned = self.restore()
+        _, learned = self.restore(upto_stage)
+        if skills:
+            unknown = [sk for sk in skills if sk not in learned]
+            if unknown:
+                raise ValueError(f"skills {unknown} are not learned by {self.path} at that stage; learned: {learned}")
+            learned = list(skills)
+        modes = list(modes) if modes else self._modes()
+        bad = [m for m in modes if m not in self._modes()]
+        if bad:
+            raise ValueError(f"modes {bad} do not apply to method {self.cfg.method!r}; valid: {self._modes()}")
         out: dict[str, dict] = {}
-        for mode in self._modes():
+        for mode in modes:
             out[mode] = {}
             for light in lightings:
                 out[mode][light] = {sk: self._evaluate(sk, mode, episodes=episodes, lighting=light,

@@ -236,3 +236,12 @@ def test_lighting_evaluation_of_a_finished_run(ppl_results, workdir):
     assert saved["lightings"] == ["dark", "warm->cold"]
     with pytest.raises(SystemExit, match="overwrite_lighting"):
         eval_lighting.main(args)
+    # The pre-trained policy, a subset of skills, one mode, another file.
+    skill = ppl_results["skills"]["pretrain"][0]
+    sub = eval_lighting.main([*args[:-3], "lightings=[dark]", "episodes=1", "upto_stage=0", f"skills=[{skill}]",
+                              "modes=[scoped]", "out=lighting_pre.json", "quiet=true"])
+    assert list(sub) == ["scoped"] and list(sub["scoped"]["dark"]) == [skill]
+    assert json.loads((workdir / "ppl" / "lighting_pre.json").read_text())["upto_stage"] == 0
+    with pytest.raises(SystemExit, match="not learned"):
+        eval_lighting.main([*args[:-3], "lightings=[dark]", "episodes=1", "upto_stage=0",
+                            f"skills=[{ppl_results['skills']['lifelong'][0]}]", "out=x.json", "quiet=true"])
