@@ -20,9 +20,10 @@ def _fmt(values: Sequence[float | None]) -> str:
 
 
 def _group(runs: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
+    """Runs by row label: ``run["label"]`` when a caller set one (a variant), else the method."""
     groups: dict[str, list] = defaultdict(list)
     for r in runs:
-        groups[r["method"]].append(r)
+        groups[r.get("label") or r["method"]].append(r)
     return groups
 
 
@@ -104,7 +105,7 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
     weights = {}
     for method in ("ppl", "ppl_text"):
         for r in runs:
-            folder = out / f"{method}_seed{r['config']['seed']}"
+            folder = Path(r["config"].get("run_dir") or out / f"{method}_seed{r['config']['seed']}")
             if r["method"] == method and (folder / "prompt_weights.json").exists():
                 weights[method] = json.loads((folder / "prompt_weights.json").read_text())
                 break

@@ -245,3 +245,15 @@ def test_lighting_evaluation_of_a_finished_run(ppl_results, workdir):
     with pytest.raises(SystemExit, match="not learned"):
         eval_lighting.main([*args[:-3], "lightings=[dark]", "episodes=1", "upto_stage=0",
                             f"skills=[{ppl_results['skills']['lifelong'][0]}]", "out=x.json", "quiet=true"])
+
+
+def test_study_report_from_finished_folders(ppl_results, workdir):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import study_report
+
+    report = study_report.main([f"out={workdir / 'report'}", f"ppl (variant)={workdir / 'ppl'}"])
+    text = report.read_text()
+    assert "| ppl (variant) (scoped) | 1 |" in text and "| ppl (variant) | 1 |" in text
+    assert (workdir / "report" / "prompt_weights.png").exists()
+    with pytest.raises(SystemExit, match="no results.json"):
+        study_report.main([f"out={workdir / 'report2'}", str(workdir / "nowhere")])
