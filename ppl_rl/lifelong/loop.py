@@ -452,7 +452,8 @@ class LifelongExperiment:
         methods (:data:`PRETRAIN_FAMILY`) and equal values of every setting outside
         :data:`LIFELONG_ONLY_KEYS`. The checkpoint is verified (sha256) and copied, with the
         journal entry of its training (its ``train_s`` counts as this run's pre-training cost);
-        the pre-training skills are evaluated again by this run.
+        the pre-training skills are evaluated again by this run unless the source evaluated the
+        very same policy (equal fingerprints: same method and weights), whose entries are reused.
 
         Raises:
             FileNotFoundError: ``source`` is not a run folder with a finished pre-training.
@@ -475,6 +476,12 @@ class LifelongExperiment:
             raise FileNotFoundError(f"pretrain_from={source}: its pre-training has not finished "
                                     "(no checkpoints/pretrain_final.pt)")
         ck = src.load_checkpoint("pretrain_final")
+        if src.is_done("pretrain/eval"):
+            # Its evaluations stand for ours where the policy is the same to the bit (same
+            # fingerprint: same method, same tensors); the entries then say where they come from.
+            for entry in src.payload("pretrain/eval").values():
+                key = (entry["skill"], entry["fingerprint"], self.cfg.eval.episodes, self.cfg.eval.seed)
+                self._eval_cache.setdefault(key, {**entry, "reused_from": f"{source}:{entry['tag']}"})
         self.run.save_checkpoint("pretrain_final", ck)
         self.run.mark_done("pretrain/train", {**src.payload("pretrain/train"), "copied_from": str(source)})
         log.info("pre-training copied from %s", source)

@@ -122,6 +122,7 @@ def test_pretraining_copied_from_another_run(ppl_results, workdir):
         original = ppl_results["pretrain"]["per_skill"][skill]
         assert entry["action_digest"] == original["action_digest"]
         assert entry["successes"] == original["successes"]
+        assert entry["reused_from"] == f"{workdir / 'ppl'}:pretrain"  # same method: same policy
 
 
 @pytest.mark.parametrize(("override", "key"), [("seed=1", "seed"), ("method=ppl_text", "pretraining"),
