@@ -190,7 +190,10 @@ class RunDir:
                 )
             else:
                 old = json.loads(cfg_file.read_text())
-                diff = config_diff(old, self.config)
+                # A setting added to the package after the run was made, at ``None`` (its neutral
+                # default: the behaviour of the code that made the run), is not a difference.
+                diff = [line for line in config_diff(old, self.config)
+                        if not line.endswith(f"{_MISSING!r} -> None")]
                 if diff:
                     raise ConfigMismatchError(
                         f"Run folder {self.path} was created with a different configuration "

@@ -39,6 +39,14 @@ def test_config_diff_message_lists_changes(tmp_path):
     assert config_diff(CFG, CFG) == []
 
 
+def test_setting_added_later_at_its_neutral_default_is_no_difference(tmp_path):
+    RunDir(tmp_path / "run", CFG).mark_done("demos", {"n": 3})
+    newer = {**CFG, "optim": {**CFG["optim"], "lr_later": None}, "added": None}
+    assert RunDir(tmp_path / "run", newer).payload("demos") == {"n": 3}
+    with pytest.raises(ConfigMismatchError, match="added: '<missing>' -> 0.1"):
+        RunDir(tmp_path / "run", {**CFG, "added": 0.1})
+
+
 def test_existing_run_without_resume_refuses_unless_overwrite(tmp_path):
     run = RunDir(tmp_path / "run", CFG)
     run.mark_done("demos")
