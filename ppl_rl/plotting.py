@@ -26,6 +26,7 @@ __all__ = [
     "plot_learning_curves",
     "plot_prompt_weights",
     "plot_success_matrix",
+    "plot_study_bars",
     "plot_transfer_bars",
 ]
 
@@ -150,6 +151,43 @@ def plot_transfer_bars(results_list: Sequence[Mapping[str, Any]], path: str | os
     ax.set_xticks(x, names, rotation=30, ha="right")
     finite = [b for b in bwt if not math.isnan(b)]
     ax.set_ylim(min([-0.1, *[b - 0.1 for b in finite]]), 1.1)
+    ax.set_ylabel("success-rate transfer")
+    ax.legend()
+    return _save(fig, path)
+
+
+def plot_study_bars(rows: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: str | os.PathLike) -> Path:
+    """Mean FWT and BWT per row over seeds, with the seeds as dots and the standard deviation as bars.
+
+    Args:
+        rows: ``{label: (fwt per seed, bwt per seed)}``, e.g. ``{"ppl (scoped)": ([.2, .3], [0, 0])}``.
+        path: where to write the PNG.
+
+    Raises:
+        ValueError: no rows, or a row without values.
+    """
+    if not rows:
+        raise ValueError("plot_study_bars needs at least one row.")
+    names = list(rows)
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(1.5 + 1.2 * len(names), 3.8))
+    for offset, idx, label in ((-0.2, 0, "FWT"), (0.2, 1, "BWT")):
+        for xi, name in zip(x, names):
+            vals = np.asarray(rows[name][idx], dtype=float)
+            if vals.size == 0:
+                raise ValueError(f"plot_study_bars: row {name!r} has no {label} values.")
+            mean = float(vals.mean())
+            err = float(vals.std(ddof=1)) if vals.size > 1 else 0.0
+            ax.bar(xi + offset, mean, 0.4, yerr=err, capsize=3, color=f"C{idx}",
+                   label=label if xi == 0 else None)
+            ax.plot(np.full(vals.size, xi + offset), vals, "k.", markersize=4)
+            ax.text(xi + offset, mean + err + 0.01 if mean >= 0 else mean - err - 0.01, f"{mean:.2f}",
+                    ha="center", va="bottom" if mean >= 0 else "top", fontsize=7)
+    ax.axhline(0.0, color="black", linewidth=0.8)
+    ax.set_xticks(x, [f"{n}\n({len(rows[n][0])} seed{'s' if len(rows[n][0]) > 1 else ''})" for n in names],
+                  rotation=30, ha="right", fontsize=8)
+    low = min(min(rows[n][1]) for n in names)
+    ax.set_ylim(min(-0.1, low - 0.15), 1.1)
     ax.set_ylabel("success-rate transfer")
     ax.legend()
     return _save(fig, path)

@@ -45,16 +45,36 @@ def lifelong_table(runs: Sequence[Mapping[str, Any]]) -> str:
     head = ["method", "seeds", *[f"FWT {s}" for s in skills], "FWT avg", "BWT", "NBT", "AUC", "BWT pretrain"]
     lines = ["| " + " | ".join(head) + " |", "|---|---:|" + "---:|" * (len(head) - 2)]
     for method, rs in groups.items():
-        modes = list(rs[0]["lifelong"])
+        modes = _modes(rs)
         for mode in modes:
-            lr = [r["lifelong"][mode] for r in rs]
+            # A mode may have been evaluated for some seeds only (``prompt.modes``).
+            lr = [r["lifelong"][mode] for r in rs if mode in r["lifelong"]]
             cells = [_fmt([x["fwt"]["per_skill"][s] for x in lr]) for s in skills]
             cells += [_fmt([x["fwt"]["mean"] for x in lr]), _fmt([x["bwt"]["mean"] for x in lr]),
                       _fmt([x["nbt"]["mean"] for x in lr]), _fmt([x["auc"]["mean"] for x in lr]),
                       _fmt([x["bwt_pretrain"] for x in lr])]
             label = method if len(modes) == 1 else f"{method} ({mode})"
-            lines.append(f"| {label} | {len(rs)} | " + " | ".join(cells) + " |")
+            lines.append(f"| {label} | {len(lr)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _modes(rs: Sequence[Mapping[str, Any]]) -> list[str]:
+    modes: list[str] = []
+    for r in rs:
+        modes += [m for m in r["lifelong"] if m not in modes]
+    return modes
+
+
+def transfer_rows(runs: Sequence[Mapping[str, Any]]) -> dict[str, tuple[list[float], list[float]]]:
+    """``{row label: (FWT per seed, BWT per seed)}`` of the lifelong runs, one row per mode."""
+    out = {}
+    for method, rs in _group([r for r in runs if r["lifelong"]]).items():
+        modes = _modes(rs)
+        for mode in modes:
+            lr = [r["lifelong"][mode] for r in rs if mode in r["lifelong"]]
+            label = method if len(modes) == 1 else f"{method} ({mode})"
+            out[label] = ([x["fwt"]["mean"] for x in lr], [x["bwt"]["mean"] for x in lr])
+    return out
 
 
 def cost_table(runs: Sequence[Mapping[str, Any]]) -> str:
@@ -100,7 +120,7 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
         parts += ["", "## Lifelong learning", "", lifelong_table(lifelong)]
     parts += ["", "## Cost", "", cost_table(runs)]
     if lifelong:
-        bars = plotting.plot_transfer_bars(lifelong, out / "transfer_bars.png")
+        bars = plotting.plot_study_bars(transfer_rows(lifelong), out / "transfer_bars.png")
         parts += ["", f"![FWT and BWT per method]({bars.name})"]
     weights = {}
     for method in ("ppl", "ppl_text"):

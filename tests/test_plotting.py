@@ -79,3 +79,12 @@ def test_learning_curves(tmp_path):
     check_png(plot_learning_curves(curves, tmp_path / "lc.png", title="FWT checkpoints"))
     with pytest.raises(ValueError, match="2 steps but 3"):
         plot_learning_curves({"x": ([0, 1], [0.1, 0.2, 0.3])}, tmp_path / "bad.png")
+
+
+def test_study_bars_with_seeds(tmp_path):
+    from ppl_rl.plotting import plot_study_bars
+
+    check_png(plot_study_bars({"ppl (scoped)": ([0.2, 0.3, 0.25], [0.0, 0.0, 0.0]), "sequential": ([0.4], [-0.25])},
+                              tmp_path / "bars.png"))
+    with pytest.raises(ValueError, match="no FWT"):
+        plot_study_bars({"x": ([], [])}, tmp_path / "empty.png")
