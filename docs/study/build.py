@@ -1,0 +1,139 @@
+"""Regenerates docs/RESULTS.md and docs/results/ from the study's run folders: python docs/study/build.py (repo root)."""
+import json, shutil, sys
+from pathlib import Path
+
+sys.path.insert(0, "recipes")
+from ppl_rl.results import load_results
+from ppl_rl.study import pretrain_table, lifelong_table, cost_table, transfer_rows
+from ppl_rl import plotting
+
+DOCS = Path("docs/results")
+DOCS.mkdir(parents=True, exist_ok=True)
+
+def runs(label, folders):
+    out = []
+    for f in folders:
+        p = Path(f) / "results.json"
+        if p.exists():
+            r = load_results(p)
+            r["label"] = label
+            r["_folder"] = f
+            out.append(r)
+    return out
+
+seq = runs("sequential", ["runs/study/sequential_seed0", "runs/study_main/sequential_seed1", "runs/study_main/sequential_seed2"])
+er = runs("er", ["runs/study_main/er_seed0", "runs/study_main/er_seed1", "runs/study_main/er_seed2"])
+lora = runs("lora (lr 1e-2)", ["runs/study_lrl1e-2/lora_seed0", "runs/study_main/lora_seed1", "runs/study_main/lora_seed2"])
+ppl = runs("ppl (lr 3e-2)", ["runs/study_lrl3e-2/ppl_seed0", "runs/study_main/ppl_seed1", "runs/study_main/ppl_seed2"])
+moe = runs("moe", ["runs/study/moe_seed0"])
+ppl_pre = runs("ppl (text-flow query)", ["runs/study/ppl_seed0", "runs/study_main/ppl_seed1", "runs/study_main/ppl_seed2"])
+ppl_text_pre = runs("ppl_text (text-only query)", ["runs/study/ppl_text_seed0"])
+dit = [dict(r, label="diffusion transformer (multitask)") for r in seq]
+
+abl = (runs("text-flow query, lr 1e-3", ["runs/study/ppl_seed0"]) + runs("text-only query, lr 1e-3", ["runs/study/ppl_text_seed0"])
+       + runs("text-flow query, lr 3e-2", ["runs/study_lrl3e-2/ppl_seed0"]) + runs("text-only query, lr 3e-2", ["runs/study_lrl3e-2/ppl_text_seed0"]))
+for r in abl:
+    r["lifelong"].pop("open", None)
+grid = (runs("ppl, lr 1e-3", ["runs/study/ppl_seed0"]) + runs("ppl, lr 1e-2", ["runs/study_lrl1e-2/ppl_seed0"])
+        + runs("ppl, lr 3e-2", ["runs/study_lrl3e-2/ppl_seed0"]) + runs("lora, lr 1e-3", ["runs/study/lora_seed0"])
+        + runs("lora, lr 1e-2", ["runs/study_lrl1e-2/lora_seed0"]) + runs("lora, lr 3e-2", ["runs/study_lrl3e-2/lora_seed0"]))
+
+main = seq + er + lora + ppl
+T = {}
+T["pretrain"] = pretrain_table(dit + moe + ppl_pre + ppl_text_pre)
+T["lifelong"] = lifelong_table(main)
+T["grid"] = lifelong_table(grid)
+T["ablation"] = lifelong_table(abl)
+T["cost"] = cost_table(seq + er + lora + ppl + moe)
+plotting.plot_study_bars(transfer_rows(main), DOCS / "study_transfer_bars.png")
+
+# lighting
+light_rows = []
+for label, f in [("diffusion transformer (multitask)", "runs/study/sequential_seed0"),
+                 ("PPL, text-flow query", "runs/study/ppl_seed0"), ("PPL, text-only query", "runs/study/ppl_text_seed0")]:
+    p = Path(f) / "lighting_pretrain.json"
+    if not p.exists():
+        continue
+    d = json.loads(p.read_text())
+    shutil.copy(p, DOCS / f"{Path(f).name}_lighting_pretrain.json")
+    mode = next(iter(d["results"]))
+    by = d["results"][mode]
+    cells = []
+    for li in d["lightings"]:
+        rs = by[li].values()
+        cells.append(sum(r["success_rate"] for r in rs) / len(rs))
+    light_rows.append((label, d["lightings"], cells, d.get("episodes")))
+if light_rows:
+    names = {"warm": "L1 warm", "warm->cold": "L2 warm->cold", "warm->cold->dark": "L3 warm->cold->dark",
+             "cold": "static cold", "dark": "static dark"}
+    lights = light_rows[0][1]
+    lines = ["| policy (pre-trained, seed 0) | " + " | ".join(names.get(l, l) for l in lights) + " |",
+             "|---|" + "---:|" * len(lights)]
+    for label, _, cells, n in light_rows:
+        lines.append(f"| {label} | " + " | ".join(f"{c:.2f}" for c in cells) + " |")
+    T["lighting"] = "\n".join(lines)
+
+# raw results
+for group in (seq, er, lora, ppl, moe, ppl_pre, ppl_text_pre, grid, abl):
+    for r in group:
+        f = Path(r["_folder"])
+        name = f"{f.parent.name.replace('study_', '').replace('study', 'first')}_{f.name}"
+        shutil.copy(f / "results.json", DOCS / f"{name}.json")
+        for png in f.glob("success_matrix_*.png"):
+            shutil.copy(png, DOCS / f"{name}_{png.name}")
+for k, v in T.items():
+    pass
+    print(f"## {k}\n{v}\n")
+
+import subprocess
+T["grid_loss"] = subprocess.run([sys.executable, "docs/study/grid.py"], capture_output=True, text=True, check=True).stdout.strip()
+tpl = Path("docs/study/RESULTS.template.md").read_text()
+for k in ("lighting_note", "reading"):
+    f = Path(f"docs/study/{k}.md")
+    T[k] = f.read_text().strip() if f.exists() else "(pending)"
+T.setdefault("lighting", "(pending)")
+for k, v in T.items():
+    tpl = tpl.replace("{{" + k + "}}", v)
+pass
+Path("docs/RESULTS.md").write_text(tpl)
+print("wrote docs/RESULTS.md")
+
+# success after the last stage over every skill learned (the last row of the full matrix)
+import statistics
+lines = ["| method | seeds | mean success on all 9 skills after the last stage | pre-training skills | lifelong skills |",
+         "|---|---:|---:|---:|---:|"]
+from collections import defaultdict
+acc = defaultdict(list)
+for r in main:
+    for mode, L in r["lifelong"].items():
+        last = L["full_matrix"]["values"][-1]
+        npre = len(r["skills"]["pretrain"])
+        label = r["label"] + (f" ({mode})" if len(r["lifelong"]) > 1 or mode == "scoped" else "")
+        acc[label].append((sum(last) / len(last), sum(last[:npre]) / npre, sum(last[npre:]) / (len(last) - npre)))
+def f(v):
+    return f"{statistics.mean(v):.2f}" + (f" ± {statistics.stdev(v):.2f}" if len(v) > 1 else "")
+for label, v in acc.items():
+    lines.append(f"| {label} | {len(v)} | " + " | ".join(f([x[i] for x in v]) for i in range(3)) + " |")
+T["final"] = "\n".join(lines)
+print(T["final"])
+def ms(vals):
+    return f"{statistics.mean(vals):.2f}" + (f" ± {statistics.stdev(vals):.2f}" if len(vals) > 1 else "")
+def fwt(group, mode=None):
+    return ms([r["lifelong"][mode or next(iter(r["lifelong"]))]["fwt"]["mean"] for r in group])
+sc = lambda g: [r for r in g if "scoped" in r["lifelong"]]
+T["fwt_ppl"] = fwt(ppl, "scoped") + f" over {len(ppl)} seeds"
+T["fwt_lora"] = fwt(lora); T["fwt_er"] = fwt(er); T["fwt_seq"] = fwt(seq)
+for key, lab in (("final_ppl", "ppl (lr 3e-2) (scoped)"), ("final_lora", "lora (lr 1e-2)"), ("final_er", "er"), ("final_seq", "sequential")):
+    T[key] = ms([x[0] for x in acc[lab]])
+T["pre_table_note"] = "averages " + ", ".join(
+    f"{name} {ms([r['pretrain']['mean'] for r in g])}" for name, g in
+    (("diffusion transformer", dit), ("MoE", moe), ("PPL", ppl_pre), ("PPL text-only", ppl_text_pre)))
+tpl = Path("docs/study/RESULTS.template.md").read_text()
+for k in ("lighting_note", "reading"):
+    fp = Path(f"docs/study/{k}.md")
+    T[k] = fp.read_text().strip() if fp.exists() else "(pending)"
+for _ in range(2):
+    for k, v in T.items():
+        tpl = tpl.replace("{{" + k + "}}", v)
+assert "{{" not in tpl, tpl[tpl.index("{{"):][:40]
+Path("docs/RESULTS.md").write_text(tpl)
