@@ -25,8 +25,8 @@ from ppl_rl.rundir import atomic_write_bytes
 __all__ = [
     "plot_learning_curves",
     "plot_prompt_weights",
-    "plot_success_matrix",
     "plot_study_bars",
+    "plot_success_matrix",
     "plot_transfer_bars",
 ]
 

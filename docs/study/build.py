@@ -1,11 +1,13 @@
 """Regenerates docs/RESULTS.md and docs/results/ from the study's run folders: python docs/study/build.py (repo root)."""
-import json, shutil, sys
+import json
+import shutil
+import sys
 from pathlib import Path
 
 sys.path.insert(0, "recipes")
-from ppl_rl.results import load_results
-from ppl_rl.study import pretrain_table, lifelong_table, cost_table, transfer_rows
 from ppl_rl import plotting
+from ppl_rl.results import load_results
+from ppl_rl.study import cost_table, lifelong_table, pretrain_table, transfer_rows
 
 DOCS = Path("docs/results")
 DOCS.mkdir(parents=True, exist_ok=True)
@@ -82,10 +84,10 @@ for group in (seq, er, lora, ppl, moe, ppl_pre, ppl_text_pre, grid, abl):
         for png in f.glob("success_matrix_*.png"):
             shutil.copy(png, DOCS / f"{name}_{png.name}")
 for k, v in T.items():
-    pass
     print(f"## {k}\n{v}\n")
 
 import subprocess
+
 T["grid_loss"] = subprocess.run([sys.executable, "docs/study/grid.py"], capture_output=True, text=True, check=True).stdout.strip()
 tpl = Path("docs/study/RESULTS.template.md").read_text()
 for k in ("lighting_note", "reading"):
@@ -94,15 +96,16 @@ for k in ("lighting_note", "reading"):
 T.setdefault("lighting", "(pending)")
 for k, v in T.items():
     tpl = tpl.replace("{{" + k + "}}", v)
-pass
 Path("docs/RESULTS.md").write_text(tpl)
 print("wrote docs/RESULTS.md")
 
 # success after the last stage over every skill learned (the last row of the full matrix)
 import statistics
+
 lines = ["| method | seeds | mean success on all 9 skills after the last stage | pre-training skills | lifelong skills |",
          "|---|---:|---:|---:|---:|"]
 from collections import defaultdict
+
 acc = defaultdict(list)
 for r in main:
     for mode, L in r["lifelong"].items():

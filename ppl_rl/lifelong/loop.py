@@ -438,9 +438,8 @@ class LifelongExperiment:
                     info["replay_bytes"] = int(sum(r.nbytes() for r in replay))
                 stage_info.append(info)
 
-        if s.uses_prompts and s.lifelong:
-            if not self.run.is_done("prompt_weights"):
-                self.run.mark_done("prompt_weights", self._record_prompt_weights())
+        if s.uses_prompts and s.lifelong and not self.run.is_done("prompt_weights"):
+            self.run.mark_done("prompt_weights", self._record_prompt_weights())
         results = self._results(pre_eval, stage_info, stage_evals, time.perf_counter() - t_start)
         self._write_outputs(results)
         return results
