@@ -1,5 +1,6 @@
 """Learning-rate search table of docs/RESULTS.md (seed 0): FWT per skill and the last-batch loss per stage."""
 import json
+from pathlib import Path
 
 rows = [("ppl", "1e-3 (= lr_prompt, first pass)", "runs/study/ppl_seed0"), ("ppl", "1e-2", "runs/study_lrl1e-2/ppl_seed0"),
         ("ppl", "3e-2", "runs/study_lrl3e-2/ppl_seed0"), ("lora", "1e-3 (= lr_prompt, first pass)", "runs/study/lora_seed0"),
