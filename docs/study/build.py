@@ -27,7 +27,7 @@ seq = runs("sequential", ["runs/study/sequential_seed0", "runs/study_main/sequen
 er = runs("er", ["runs/study_main/er_seed0", "runs/study_main/er_seed1", "runs/study_main/er_seed2"])
 lora = runs("lora (lr 1e-2)", ["runs/study_lrl1e-2/lora_seed0", "runs/study_main/lora_seed1", "runs/study_main/lora_seed2"])
 ppl = runs("ppl (lr 3e-2)", ["runs/study_lrl3e-2/ppl_seed0", "runs/study_main/ppl_seed1", "runs/study_main/ppl_seed2"])
-moe = runs("moe", ["runs/study/moe_seed0"])
+moe = runs("moe", ["runs/study/moe_seed0", "runs/study_main/moe_seed1", "runs/study_main/moe_seed2"])
 ppl_pre = runs("ppl (text-flow query)", ["runs/study/ppl_seed0", "runs/study_main/ppl_seed1", "runs/study_main/ppl_seed2"])
 ppl_text_pre = runs("ppl_text (text-only query)", ["runs/study/ppl_text_seed0"])
 dit = [dict(r, label="diffusion transformer (multitask)") for r in seq]
