@@ -40,12 +40,26 @@ grid = (runs("ppl, lr 1e-3", ["runs/study/ppl_seed0"]) + runs("ppl, lr 1e-2", ["
         + runs("ppl, lr 3e-2", ["runs/study_lrl3e-2/ppl_seed0"]) + runs("lora, lr 1e-3", ["runs/study/lora_seed0"])
         + runs("lora, lr 1e-2", ["runs/study_lrl1e-2/lora_seed0"]) + runs("lora, lr 3e-2", ["runs/study_lrl3e-2/lora_seed0"]))
 
+pool = []
+for m in (5, 20, 40):
+    pool += runs(f"ppl, m_pre {m}", [f"runs/study_pool{m}/ppl_seed0"])
 main = seq + er + lora + ppl
 T = {}
 T["pretrain"] = pretrain_table(dit + moe + ppl_pre + ppl_text_pre)
 T["lifelong"] = lifelong_table(main)
 T["grid"] = lifelong_table(grid)
 T["ablation"] = lifelong_table(abl)
+if pool:
+    sk = pool[0]["skills"]["lifelong"]
+    lines = ["| pool | components after pre-training | pre-training avg | " + " | ".join(f"FWT {x}" for x in sk) + " | FWT avg |",
+             "|---|---:|---:|" + "---:|" * (len(sk) + 1)]
+    for r in pool:
+        L = r["lifelong"]["scoped"]
+        lines.append(f"| {r['label']} | {r['config']['prompt']['m_pre']} | {r['pretrain']['mean']:.2f} | "
+                     + " | ".join(f"{L['fwt']['per_skill'][x]:.2f}" for x in sk) + f" | {L['fwt']['mean']:.2f} |")
+    T["pool"] = "\n".join(lines)
+else:
+    T["pool"] = "(not run)"
 T["cost"] = cost_table(seq + er + lora + ppl + moe)
 plotting.plot_study_bars(transfer_rows(main), DOCS / "study_transfer_bars.png")
 
@@ -76,7 +90,7 @@ if light_rows:
     T["lighting"] = "\n".join(lines)
 
 # raw results
-for group in (seq, er, lora, ppl, moe, ppl_pre, ppl_text_pre, grid, abl):
+for group in (seq, er, lora, ppl, moe, ppl_pre, ppl_text_pre, grid, abl, pool):
     for r in group:
         f = Path(r["_folder"])
         name = f"{f.parent.name.replace('study_', '').replace('study', 'first')}_{f.name}"
