@@ -32,6 +32,12 @@ METHODS = (
 #: Methods with a lifelong stage (the others are evaluated after pre-training only).
 LIFELONG_METHODS = ("sequential", "er", "lora", "ppl", "ppl_text", "ppl_no_pretrain_prompts")
 PROFILES = ("smoke", "default", "full", "gpu")
+#: Lifelong learning rate per method when ``train.lr_lifelong`` is unset. Measured on the default
+#: profile, seed 0, from the same pre-trained checkpoints, grid {1e-3, 1e-2, 3e-2} for both
+#: (docs/RESULTS.md, section 3): PPL FWT 0.06 / 0.18 / 0.23; LoRA 0.18 / 0.21 / diverged. The PPL
+#: ablations use PPL's value so that they differ from it in one thing only. Sequential and ER
+#: fine-tune at ``lr_backbone``.
+LIFELONG_LR: dict[str, float] = {"lora": 1e-2, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2}
 LOGGERS = ("wandb", "csv", "none")
 
 
@@ -101,10 +107,10 @@ class TrainConfig:
     #: mean pre-training success was 0.33 with 1e-3 against 0.08 with 1e-4 (20 episodes per skill).
     lr_backbone: float = 1e-3
     lr_prompt: float = 1e-3
-    #: Learning rate of every parameter a lifelong stage trains, for every method (the whole
-    #: backbone for ``sequential``/``er``, the new adapter for ``lora``, the new components for
-    #: PPL). ``None``: the backbone's parameters at ``lr_backbone``, prompts and adapters at
-    #: ``lr_prompt``.
+    #: Learning rate of every parameter a lifelong stage trains (the whole backbone for
+    #: ``sequential``/``er``, the new adapter for ``lora``, the new components for PPL), for every
+    #: method. ``None``: the method's own, :data:`LIFELONG_LR` (``lr_backbone`` for the others),
+    #: resolved by :func:`load_config`.
     lr_lifelong: float | None = None
     weight_decay: float = 1e-6
     warmup_steps: int = 100
@@ -220,6 +226,9 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
     _check_choice("prompt.query", cfg.prompt.query, ("text_flow", "text"))
     for mode in cfg.prompt.modes:
         _check_choice("prompt mode", mode, ("scoped", "open"))
+    if cfg.train.lr_lifelong is None:
+        # Stored resolved, so that a run's config.json names the learning rate it used.
+        cfg.train.lr_lifelong = LIFELONG_LR.get(cfg.method, cfg.train.lr_backbone)
     if cfg.policy.n_action_steps > cfg.policy.horizon:
         raise ValueError(
             f"policy.n_action_steps={cfg.policy.n_action_steps} exceeds policy.horizon={cfg.policy.horizon}"

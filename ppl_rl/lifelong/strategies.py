@@ -29,7 +29,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
-from ppl_rl.config import METHODS, Config
+from ppl_rl.config import LIFELONG_LR, METHODS, Config
 from ppl_rl.modules.actor import DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
 from ppl_rl.modules.lora import TaskLoRA
 from ppl_rl.modules.prompt_pool import PrimitivePromptPool
@@ -94,9 +94,10 @@ class Strategy:
         return [{"params": list(self.policy.parameters()), "lr": self.cfg.train.lr_backbone}]
 
     def lifelong_lr(self, default: float) -> float:
-        """Learning rate of the parameters a lifelong stage trains (``train.lr_lifelong`` if set)."""
+        """Learning rate of what a lifelong stage trains: ``train.lr_lifelong`` if set, else the
+        method's :data:`~ppl_rl.config.LIFELONG_LR`, else ``default`` (the backbone's)."""
         lr = self.cfg.train.lr_lifelong
-        return default if lr is None else float(lr)
+        return float(LIFELONG_LR.get(self.name, default) if lr is None else lr)
 
     def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
         """Prepare lifelong stage ``stage`` (1-based) learning ``skill``; returns parameter groups.
@@ -230,7 +231,7 @@ class LoRAStrategy(Strategy):
         self.lora.add_adapter(skill)  # only the new adapter trains
         self._training_skill = skill
         params = list(self.lora.adapter_parameters(skill).values())
-        return [{"params": params, "lr": self.lifelong_lr(self.cfg.train.lr_prompt)}]
+        return [{"params": params, "lr": self.lifelong_lr(self.cfg.train.lr_backbone)}]
 
     def eval_policy(self, text_module, skill, skill_id, mode="open", seed=None):
         if skill in self.lora.adapters:
@@ -315,7 +316,7 @@ class PPLStrategy(Strategy):
             self.pool_active = True
         self.pool.freeze_old()
         params = [p for p in self.pool.parameters() if p.requires_grad]
-        lr = self.lifelong_lr(self.cfg.train.lr_prompt)
+        lr = self.lifelong_lr(self.cfg.train.lr_backbone)
         groups = [{"params": params, "lr": lr}]
         q = [p for p in self.query.parameters() if p.requires_grad]
         if q:

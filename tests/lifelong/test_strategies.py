@@ -146,7 +146,9 @@ def test_lifelong_learning_rate_applies_to_what_a_new_skill_trains(method):
     cfg, s = _strategy(method)
     pre = {id(p): g["lr"] for g in s.setup_pretrain() for p in g["params"]}
     default = s.setup_stage(1, "grasp_banana", 4)
-    expected = cfg.train.lr_backbone if method in ("sequential", "er") else cfg.train.lr_prompt
+    from ppl_rl.config import LIFELONG_LR
+
+    expected = cfg.train.lr_backbone if method in ("sequential", "er") else LIFELONG_LR[method]
     assert {g["lr"] for g in default} == {expected}
     cfg2 = load_config(["profile=smoke", f"method={method}", "train.lr_lifelong=0.0123"])
     s2 = make_strategy(cfg2, S, A, DT, _stats())
