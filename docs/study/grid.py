@@ -5,7 +5,7 @@ from pathlib import Path
 rows = [("ppl", "1e-3 (= lr_prompt, first pass)", "runs/study/ppl_seed0"), ("ppl", "1e-2", "runs/study_lrl1e-2/ppl_seed0"),
         ("ppl", "3e-2", "runs/study_lrl3e-2/ppl_seed0"), ("lora", "1e-3 (= lr_prompt, first pass)", "runs/study/lora_seed0"),
         ("lora", "1e-2", "runs/study_lrl1e-2/lora_seed0"), ("lora", "3e-2", "runs/study_lrl3e-2/lora_seed0")]
-print("| method | lifelong lr | " + " | ".join(["FWT grasp_banana", "FWT place_cube_on_plate", "FWT close_drawer", "FWT press_button", "FWT put_mug_in_drawer"]) + " | FWT avg | final training loss per stage |")
+print("| method | lifelong lr | " + " | ".join(["FWT grasp_banana", "FWT place_cube_on_plate", "FWT close_drawer", "FWT press_button", "FWT put_mug_in_drawer"]) + " | FWT avg | last-batch loss per stage |")
 print("|---|---|---:|---:|---:|---:|---:|---:|---|")
 for m, lr, f in rows:
     try:
