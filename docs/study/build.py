@@ -43,6 +43,7 @@ grid = (runs("ppl, lr 1e-3", ["runs/study/ppl_seed0"]) + runs("ppl, lr 1e-2", ["
 pool = []
 for m in (5, 20, 40):
     pool += runs(f"ppl, m_pre {m}", [f"runs/study_pool{m}/ppl_seed0"])
+pool += runs("ppl_no_pretrain_prompts", ["runs/study_nopre/ppl_no_pretrain_prompts_seed0"])
 main = seq + er + lora + ppl
 T = {}
 T["pretrain"] = pretrain_table(dit + moe + ppl_pre + ppl_text_pre)
@@ -55,7 +56,7 @@ if pool:
              "|---|---:|---:|" + "---:|" * (len(sk) + 1)]
     for r in pool:
         L = r["lifelong"]["scoped"]
-        lines.append(f"| {r['label']} | {r['config']['prompt']['m_pre']} | {r['pretrain']['mean']:.2f} | "
+        lines.append(f"| {r['label']} | {r['config']['prompt']['m_pre'] if r['method'] == 'ppl' else 0} | {r['pretrain']['mean']:.2f} | "
                      + " | ".join(f"{L['fwt']['per_skill'][x]:.2f}" for x in sk) + f" | {L['fwt']['mean']:.2f} |")
     T["pool"] = "\n".join(lines)
 else:
