@@ -26,14 +26,20 @@ def runs(label, folders):
 seq = runs("sequential", ["runs/study/sequential_seed0", "runs/study_main/sequential_seed1", "runs/study_main/sequential_seed2"])
 er = runs("er", ["runs/study_main/er_seed0", "runs/study_main/er_seed1", "runs/study_main/er_seed2"])
 lora = runs("lora (lr 1e-2)", ["runs/study_lrl1e-2/lora_seed0", "runs/study_main/lora_seed1", "runs/study_main/lora_seed2"])
-ppl = runs("ppl (lr 3e-2)", ["runs/study_lrl3e-2/ppl_seed0", "runs/study_main/ppl_seed1", "runs/study_main/ppl_seed2"])
+def first_of(*folders):
+    """The first folder that has finished (the open-mode reruns of seeds 1-2 also hold their scoped evaluations)."""
+    return next((f for f in folders if (Path(f) / "results.json").exists()), folders[-1])
+
+ppl_folders = ["runs/study_lrl3e-2/ppl_seed0"] + [first_of(f"runs/study_open/ppl_seed{s}", f"runs/study_main/ppl_seed{s}") for s in (1, 2)]
+ppl = runs("ppl (lr 3e-2)", ppl_folders)
 moe = runs("moe", ["runs/study/moe_seed0", "runs/study_main/moe_seed1", "runs/study_main/moe_seed2"])
 ppl_pre = runs("ppl (text-flow query)", ["runs/study/ppl_seed0", "runs/study_main/ppl_seed1", "runs/study_main/ppl_seed2"])
-ppl_text_pre = runs("ppl_text (text-only query)", ["runs/study/ppl_text_seed0"])
+ppl_text_pre = runs("ppl_text (text-only query)", ["runs/study/ppl_text_seed0", "runs/study_main/ppl_text_seed1", "runs/study_main/ppl_text_seed2"])
 dit = [dict(r, label="diffusion transformer (multitask)") for r in seq]
 
 abl = (runs("text-flow query, lr 1e-3", ["runs/study/ppl_seed0"]) + runs("text-only query, lr 1e-3", ["runs/study/ppl_text_seed0"])
-       + runs("text-flow query, lr 3e-2", ["runs/study_lrl3e-2/ppl_seed0"]) + runs("text-only query, lr 3e-2", ["runs/study_lrl3e-2/ppl_text_seed0"]))
+       + runs("text-flow query, lr 3e-2", ppl_folders)
+       + runs("text-only query, lr 3e-2", ["runs/study_lrl3e-2/ppl_text_seed0", "runs/study_main/ppl_text_seed1", "runs/study_main/ppl_text_seed2"]))
 for r in abl:
     r["lifelong"].pop("open", None)
 grid = (runs("ppl, lr 1e-3", ["runs/study/ppl_seed0"]) + runs("ppl, lr 1e-2", ["runs/study_lrl1e-2/ppl_seed0"])
@@ -105,7 +111,7 @@ import subprocess
 
 T["grid_loss"] = subprocess.run([sys.executable, "docs/study/grid.py"], capture_output=True, text=True, check=True).stdout.strip()
 tpl = Path("docs/study/RESULTS.template.md").read_text()
-for k in ("lighting_note", "reading"):
+for k in ("lighting_note", "reading", "prompt_share"):
     f = Path(f"docs/study/{k}.md")
     T[k] = f.read_text().strip() if f.exists() else "(pending)"
 T.setdefault("lighting", "(pending)")
@@ -147,7 +153,7 @@ T["pre_table_note"] = "averages " + ", ".join(
     f"{name} {ms([r['pretrain']['mean'] for r in g])}" for name, g in
     (("diffusion transformer", dit), ("MoE", moe), ("PPL", ppl_pre), ("PPL text-only", ppl_text_pre)))
 tpl = Path("docs/study/RESULTS.template.md").read_text()
-for k in ("lighting_note", "reading"):
+for k in ("lighting_note", "reading", "prompt_share"):
     fp = Path(f"docs/study/{k}.md")
     T[k] = fp.read_text().strip() if fp.exists() else "(pending)"
 for _ in range(2):
