@@ -56,17 +56,24 @@ T["pretrain"] = pretrain_table(dit + moe + ppl_pre + ppl_text_pre)
 T["lifelong"] = lifelong_table(main)
 T["grid"] = lifelong_table(grid)
 T["ablation"] = lifelong_table(abl)
-if pool:
-    sk = pool[0]["skills"]["lifelong"]
+def pool_table(rows):
+    if not rows:
+        return "(not run)"
+    sk = rows[0]["skills"]["lifelong"]
     lines = ["| pool | components after pre-training | pre-training avg | " + " | ".join(f"FWT {x}" for x in sk) + " | FWT avg |",
              "|---|---:|---:|" + "---:|" * (len(sk) + 1)]
-    for r in pool:
+    for r in rows:
         L = r["lifelong"]["scoped"]
         lines.append(f"| {r['label']} | {r['config']['prompt']['m_pre'] if r['method'] == 'ppl' else 0} | {r['pretrain']['mean']:.2f} | "
                      + " | ".join(f"{L['fwt']['per_skill'][x]:.2f}" for x in sk) + f" | {L['fwt']['mean']:.2f} |")
-    T["pool"] = "\n".join(lines)
-else:
-    T["pool"] = "(not run)"
+    return "\n".join(lines)
+
+
+T["pool"] = pool_table(pool)
+pool_full = (runs("ppl, m_pre 5", ["runs/study_pool5_full/ppl_seed0"]) + runs("ppl, m_pre 20", ["runs/study_lrl3e-2/ppl_seed0"])
+             + runs("ppl, m_pre 40", ["runs/study_pool40_full/ppl_seed0"])
+             + runs("ppl_no_pretrain_prompts", ["runs/study_nopre_full/ppl_no_pretrain_prompts_seed0"]))
+T["pool_full"] = pool_table(pool_full)
 T["cost"] = cost_table(seq + er + lora + ppl + moe)
 plotting.plot_study_bars(transfer_rows(main), DOCS / "study_transfer_bars.png")
 
@@ -97,7 +104,7 @@ if light_rows:
     T["lighting"] = "\n".join(lines)
 
 # raw results
-for group in (seq, er, lora, ppl, moe, ppl_pre, ppl_text_pre, grid, abl, pool):
+for group in (seq, er, lora, ppl, moe, ppl_pre, ppl_text_pre, grid, abl, pool, pool_full):
     for r in group:
         f = Path(r["_folder"])
         name = f"{f.parent.name.replace('study_', '').replace('study', 'first')}_{f.name}"
@@ -111,7 +118,7 @@ import subprocess
 
 T["grid_loss"] = subprocess.run([sys.executable, "docs/study/grid.py"], capture_output=True, text=True, check=True).stdout.strip()
 tpl = Path("docs/study/RESULTS.template.md").read_text()
-for k in ("lighting_note", "reading", "prompt_share"):
+for k in ("lighting_note", "reading", "prompt_share", "pool_full_note"):
     f = Path(f"docs/study/{k}.md")
     T[k] = f.read_text().strip() if f.exists() else "(pending)"
 T.setdefault("lighting", "(pending)")
@@ -153,7 +160,7 @@ T["pre_table_note"] = "averages " + ", ".join(
     f"{name} {ms([r['pretrain']['mean'] for r in g])}" for name, g in
     (("diffusion transformer", dit), ("MoE", moe), ("PPL", ppl_pre), ("PPL text-only", ppl_text_pre)))
 tpl = Path("docs/study/RESULTS.template.md").read_text()
-for k in ("lighting_note", "reading", "prompt_share"):
+for k in ("lighting_note", "reading", "prompt_share", "pool_full_note"):
     fp = Path(f"docs/study/{k}.md")
     T[k] = fp.read_text().strip() if fp.exists() else "(pending)"
 for _ in range(2):
