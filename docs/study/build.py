@@ -34,12 +34,14 @@ ppl_folders = ["runs/study_lrl3e-2/ppl_seed0"] + [first_of(f"runs/study_open/ppl
 ppl = runs("ppl (lr 3e-2)", ppl_folders)
 moe = runs("moe", ["runs/study/moe_seed0", "runs/study_main/moe_seed1", "runs/study_main/moe_seed2"])
 ppl_pre = runs("ppl (text-flow query)", ["runs/study/ppl_seed0", "runs/study_main/ppl_seed1", "runs/study_main/ppl_seed2"])
-ppl_text_pre = runs("ppl_text (text-only query)", ["runs/study/ppl_text_seed0", "runs/study_main/ppl_text_seed1", "runs/study_main/ppl_text_seed2"])
+ppl_text_folders = ["runs/study_lrl3e-2/ppl_text_seed0", "runs/study_main/ppl_text_seed1", "runs/study_main/ppl_text_seed2"]
+# seed 0's pre-training is that of the first pass (the lr 3e-2 run copies it)
+ppl_text_pre = runs("ppl_text (text-only query)", ["runs/study/ppl_text_seed0"] + ppl_text_folders[1:])
 dit = [dict(r, label="diffusion transformer (multitask)") for r in seq]
 
 abl = (runs("text-flow query, lr 1e-3", ["runs/study/ppl_seed0"]) + runs("text-only query, lr 1e-3", ["runs/study/ppl_text_seed0"])
        + runs("text-flow query, lr 3e-2", ppl_folders)
-       + runs("text-only query, lr 3e-2", ["runs/study_lrl3e-2/ppl_text_seed0", "runs/study_main/ppl_text_seed1", "runs/study_main/ppl_text_seed2"]))
+       + runs("text-only query, lr 3e-2", ppl_text_folders))
 for r in abl:
     r["lifelong"].pop("open", None)
 grid = (runs("ppl, lr 1e-3", ["runs/study/ppl_seed0"]) + runs("ppl, lr 1e-2", ["runs/study_lrl1e-2/ppl_seed0"])
@@ -156,6 +158,12 @@ T["fwt_ppl"] = fwt(ppl, "scoped") + f" over {len(ppl)} seeds"
 T["fwt_lora"] = fwt(lora); T["fwt_er"] = fwt(er); T["fwt_seq"] = fwt(seq)
 for key, lab in (("final_ppl", "ppl (lr 3e-2) (scoped)"), ("final_lora", "lora (lr 1e-2)"), ("final_er", "er"), ("final_seq", "sequential")):
     T[key] = ms([x[0] for x in acc[lab]])
+def abl_fwt(label):
+    g = [r for r in abl if r["label"] == label]
+    return f"{fwt(g, 'scoped')} ({len(g)} seed{'s' if len(g) > 1 else ''})"
+T["text_note"] = (f"FWT of the text-only against the text-flow query: {abl_fwt('text-only query, lr 1e-3')} vs "
+                  f"{abl_fwt('text-flow query, lr 1e-3')} at 1e-3, {abl_fwt('text-only query, lr 3e-2')} vs "
+                  f"{abl_fwt('text-flow query, lr 3e-2')} at 3e-2")
 T["pre_table_note"] = "averages " + ", ".join(
     f"{name} {ms([r['pretrain']['mean'] for r in g])}" for name, g in
     (("diffusion transformer", dit), ("MoE", moe), ("PPL", ppl_pre), ("PPL text-only", ppl_text_pre)))
