@@ -72,9 +72,15 @@ def pool_table(rows):
 
 
 T["pool"] = pool_table(pool)
-pool_full = (runs("ppl, m_pre 5", ["runs/study_pool5_full/ppl_seed0"]) + runs("ppl, m_pre 20", ["runs/study_lrl3e-2/ppl_seed0"])
-             + runs("ppl, m_pre 40", ["runs/study_pool40_full/ppl_seed0"])
-             + runs("ppl_no_pretrain_prompts", ["runs/study_nopre_full/ppl_no_pretrain_prompts_seed0"]))
+pool_full = (runs("ppl, m_pre 5, seed 0", ["runs/study_pool5_full/ppl_seed0"])
+             + runs("ppl, m_pre 20, seed 0", ["runs/study_lrl3e-2/ppl_seed0"])
+             + runs("ppl, m_pre 40, seed 0", ["runs/study_pool40_full/ppl_seed0"])
+             + runs("ppl_no_pretrain_prompts, seed 0", ["runs/study_nopre_full/ppl_no_pretrain_prompts_seed0"])
+             + runs("ppl, m_pre 5, seed 1", ["runs/study_pool5_full/ppl_seed1"])
+             + runs("ppl, m_pre 20, seed 1", [ppl_folders[1]])
+             + runs("ppl_no_pretrain_prompts, seed 1", ["runs/study_nopre_full/ppl_no_pretrain_prompts_seed1"])
+             + runs("ppl, m_pre 20, seed 2", [ppl_folders[2]])
+             + runs("ppl_no_pretrain_prompts, seed 2", ["runs/study_nopre_full/ppl_no_pretrain_prompts_seed2"]))
 T["pool_full"] = pool_table(pool_full)
 T["cost"] = cost_table(seq + er + lora + ppl + moe)
 plotting.plot_study_bars(transfer_rows(main), DOCS / "study_transfer_bars.png")
