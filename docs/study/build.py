@@ -85,30 +85,39 @@ T["pool_full"] = pool_table(pool_full)
 T["cost"] = cost_table(seq + er + lora + ppl + moe)
 plotting.plot_study_bars(transfer_rows(main), DOCS / "study_transfer_bars.png")
 
-# lighting
+# lighting: the pre-trained policy of each seed (the diffusion transformer of seed 1 is read from the
+# lora run, whose stage-0 policy is the same copied checkpoint: the sequential folder of seed 1 was made
+# before train.lr_lifelong was resolved at load time and does not reopen)
+import statistics as _st
+
 light_rows = []
-for label, f in [("diffusion transformer (multitask)", "runs/study/sequential_seed0"),
-                 ("PPL, text-flow query", "runs/study/ppl_seed0"), ("PPL, text-only query", "runs/study/ppl_text_seed0")]:
-    p = Path(f) / "lighting_pretrain.json"
-    if not p.exists():
-        continue
-    d = json.loads(p.read_text())
-    shutil.copy(p, DOCS / f"{Path(f).name}_lighting_pretrain.json")
-    mode = next(iter(d["results"]))
-    by = d["results"][mode]
-    cells = []
-    for li in d["lightings"]:
-        rs = by[li].values()
-        cells.append(sum(r["success_rate"] for r in rs) / len(rs))
-    light_rows.append((label, d["lightings"], cells, d.get("episodes")))
+for label, folders in [("diffusion transformer (multitask)", ["runs/study/sequential_seed0", "runs/study_main/lora_seed1"]),
+                       ("PPL, text-flow query", ["runs/study/ppl_seed0", "runs/study_main/ppl_seed1"]),
+                       ("PPL, text-only query", ["runs/study/ppl_text_seed0", "runs/study_main/ppl_text_seed1"])]:
+    per_seed, lights = [], None
+    for f in folders:
+        fp = Path(f) / "lighting_pretrain.json"
+        if not fp.exists():
+            continue
+        d = json.loads(fp.read_text())
+        shutil.copy(fp, DOCS / f"{Path(f).parent.name.replace('study_', '').replace('study', 'first')}_{Path(f).name}_lighting_pretrain.json")
+        by = d["results"][next(iter(d["results"]))]
+        lights = d["lightings"]
+        per_seed.append([sum(r["success_rate"] for r in by[li].values()) / len(by[li]) for li in lights])
+    if per_seed:
+        light_rows.append((label, lights, per_seed))
 if light_rows:
     names = {"warm": "L1 warm", "warm->cold": "L2 warm->cold", "warm->cold->dark": "L3 warm->cold->dark",
              "cold": "static cold", "dark": "static dark"}
     lights = light_rows[0][1]
-    lines = ["| policy (pre-trained, seed 0) | " + " | ".join(names.get(l, l) for l in lights) + " |",
-             "|---|" + "---:|" * len(lights)]
-    for label, _, cells, n in light_rows:
-        lines.append(f"| {label} | " + " | ".join(f"{c:.2f}" for c in cells) + " |")
+    lines = ["| policy (pre-trained) | seeds | " + " | ".join(names.get(l, l) for l in lights) + " |",
+             "|---|---:|" + "---:|" * len(lights)]
+    for label, _, per_seed in light_rows:
+        cells = []
+        for j in range(len(lights)):
+            v = [c[j] for c in per_seed]
+            cells.append(f"{_st.mean(v):.2f}" + (f" ± {_st.stdev(v):.2f}" if len(v) > 1 else ""))
+        lines.append(f"| {label} | {len(per_seed)} | " + " | ".join(cells) + " |")
     T["lighting"] = "\n".join(lines)
 
 # raw results
