@@ -5,7 +5,8 @@
 For stage k the policy after that stage is restored, the prompt query is computed on 512 seeded
 samples of skill k's demonstrations, and the prompt ``p = sum_m alpha_m P_m`` is split into the part
 of the frozen components (pre-training and earlier skills) and that of the skill's own new ones.
-Runs made before ``train.lr_lifelong`` existed are refused (their stored config lacks it).
+Run folders whose stored config no longer reopens (made before ``train.lr_lifelong`` was resolved
+at load time) are refused by the run-folder guard, with the differing key.
 Printed per stage: number of components, mean |alpha| of old and new components, the mean norm of
 the two parts, and the new part's share ``|p_new| / (|p_old| + |p_new|)``.
 """
@@ -34,8 +35,9 @@ def stage_shares(folder: Path, n_samples: int = 512) -> list[dict]:
         with torch.no_grad():
             q = s.query(batch)[keys.PROMPT_QUERY].reshape(n_samples, -1)
             pool = s.pool
-            P = torch.cat(list(pool.P)); K = torch.cat(list(pool.K)); A = torch.cat(list(pool.A))
-            alpha = torch.nn.functional.cosine_similarity(q.unsqueeze(-2) * A, K, dim=-1)
+            pool.mode = "open"  # the new skill's scope is every component: the same weights
+            _, alpha = pool.compute(q)
+            P = torch.cat(list(pool.P))
             new = pool.chunk_sizes[-1]
             flat = P.reshape(P.shape[0], -1)
             p_old = alpha[:, :-new] @ flat[:-new]
