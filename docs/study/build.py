@@ -134,15 +134,7 @@ for k, v in T.items():
 import subprocess
 
 T["grid_loss"] = subprocess.run([sys.executable, "docs/study/grid.py"], capture_output=True, text=True, check=True).stdout.strip()
-tpl = Path("docs/study/RESULTS.template.md").read_text()
-for k in ("lighting_note", "reading", "prompt_share", "pool_full_note"):
-    f = Path(f"docs/study/{k}.md")
-    T[k] = f.read_text().strip() if f.exists() else "(pending)"
 T.setdefault("lighting", "(pending)")
-for k, v in T.items():
-    tpl = tpl.replace("{{" + k + "}}", v)
-Path("docs/RESULTS.md").write_text(tpl)
-print("wrote docs/RESULTS.md")
 
 # success after the last stage over every skill learned (the last row of the full matrix)
 import statistics
@@ -191,3 +183,4 @@ for _ in range(2):
         tpl = tpl.replace("{{" + k + "}}", v)
 assert "{{" not in tpl, tpl[tpl.index("{{"):][:40]
 Path("docs/RESULTS.md").write_text(tpl)
+print("wrote docs/RESULTS.md")
