@@ -17,7 +17,7 @@ _STATE_STEP = (keys.OBSERVATION, "_state_step")
 
 
 def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_flow: bool = True,
-                    render: bool = True) -> TransformedEnv:
+                    render: bool = True, n_envs: int | None = None) -> TransformedEnv:
     """The skill's env with the transforms every policy here expects.
 
     ``InitTracker`` (``is_init``, which resets the actor's action queue), the optical-flow transform
@@ -31,12 +31,14 @@ def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_f
         lighting: override of ``cfg.env.lighting`` (robustness evaluation).
         with_flow: add the flow transform (needed by the text-flow prompt query).
         render: render images (required for flow).
+        n_envs: ``None`` for one episode at a time; an int for a batch of that many simulators
+            (:class:`~ppl_rl.envs.TabletopBatchEnv`, batched evaluation).
     """
     from ppl_rl.envs import make_env
     from ppl_rl.modules.flow import OpticalFlowTransform
 
     env = make_env(suite=cfg.env.suite, skill=skill, image_size=cfg.env.image_size,
-                   lighting=lighting or cfg.env.lighting, render=render or with_flow)
+                   lighting=lighting or cfg.env.lighting, render=render or with_flow, n_envs=n_envs)
     transforms = [InitTracker()]
     if with_flow:
         transforms.append(OpticalFlowTransform(backend=cfg.data.flow_backend))

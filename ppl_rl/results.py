@@ -91,6 +91,7 @@ _EVAL_RESULT = {
         "seeds": {"type": "array", "items": {"type": "integer"}},
         "wall_time_s": {"type": "number", "minimum": 0},
         "videos": _str_list,
+        "action_digests": _str_list,
     },
 }
 _SKILL_EVALS = {"type": "object", "additionalProperties": _EVAL_RESULT}

@@ -21,6 +21,7 @@ from ppl_rl.envs.lighting import LIGHT_PRESETS, LIGHT_SCHEDULES, LightingSchedul
 from ppl_rl.envs.skills import Phase, SkillSpec
 from ppl_rl.envs.suites import Suite, get_suite, list_suites
 from ppl_rl.envs.tabletop import ACTION_DIM, TabletopEnv
+from ppl_rl.envs.batched import TabletopBatchEnv  # noqa: E402  (needs TabletopEnv)
 
 
 def make_env(
@@ -31,7 +32,8 @@ def make_env(
     render: bool = True,
     seed: int | None = None,
     device: str | torch.device = "cpu",
-) -> TabletopEnv:
+    n_envs: int | None = None,
+) -> TabletopEnv | TabletopBatchEnv:
     """Builds the TorchRL env of one skill of a suite.
 
     Args:
@@ -43,9 +45,12 @@ def make_env(
         render: whether to render the agentview image. Defaults to ``True``.
         seed: seed of the initial-state generator. Defaults to ``None`` (seed 0).
         device: device of the output tensors. Defaults to ``"cpu"``.
+        n_envs: ``None`` (default) for one episode at a time; an int for a
+            :class:`TabletopBatchEnv` of that many simulators (batch size ``[n_envs]``; element
+            ``i`` seeded with ``seed + i``).
 
     Returns:
-        A :class:`TabletopEnv` with batch size ``[]``.
+        A :class:`TabletopEnv` with batch size ``[]``, or a :class:`TabletopBatchEnv`.
 
     Raises:
         KeyError: unknown suite or skill (the message lists the valid names).
@@ -54,6 +59,9 @@ def make_env(
     if lighting not in LIGHT_SCHEDULES:
         raise ValueError(f"Unknown lighting {lighting!r}; valid values are {valid_lighting()}.")
     spec = get_suite(suite).skill(skill)
+    if n_envs is not None:
+        return TabletopBatchEnv(spec, n_envs, image_size=image_size, lighting=lighting, render=render,
+                                seed=seed, device=device, suite_name=suite)
     return TabletopEnv(spec, image_size=image_size, lighting=lighting, render=render, seed=seed,
                        device=device, suite_name=suite)
 
@@ -67,6 +75,7 @@ __all__ = [
     "ScriptedExpert",
     "SkillSpec",
     "Suite",
+    "TabletopBatchEnv",
     "TabletopEnv",
     "get_suite",
     "list_suites",

@@ -148,11 +148,30 @@ class TabletopEnv(EnvBase):
         # (seed, episode) and a re-seeded env replays bit-identically.
         self.episode_index = -1
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def begin_episode(self) -> bool:
+        """Draws the next initial state from the env's generator; returns the success flag.
+
+        The simulator-level part of :meth:`reset`, shared with
+        :class:`~ppl_rl.envs.batched.TabletopBatchEnv`.
+        """
         self.episode_index += 1
         self.step_count = 0
         self.episode_info = self.skill.init_fn(self.sim, self._rng)
+        return bool(self.skill.success_fn(self.sim, self.episode_info))
+
+    def advance(self, action: np.ndarray) -> tuple[bool, bool]:
+        """Applies one ``[4]`` action to the simulator; returns ``(success, truncated)``.
+
+        The simulator-level part of :meth:`step`, shared with
+        :class:`~ppl_rl.envs.batched.TabletopBatchEnv`.
+        """
+        self.sim.apply_action(action)
+        self.step_count += 1
         success = bool(self.skill.success_fn(self.sim, self.episode_info))
+        return success, self.step_count >= self.skill.horizon and not success
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        success = self.begin_episode()
         flags = torch.tensor([[success], [False], [False], [False]], device=self.device).unbind(0)
         return self._observe(flags[0], {keys.DONE: flags[1], keys.TERMINATED: flags[2],
                                         keys.TRUNCATED: flags[3]})
@@ -172,10 +191,7 @@ class TabletopEnv(EnvBase):
                 f"{type(self).__name__} expects {keys.ACTION!r} as Bounded(low=-1, high=1, "
                 f"shape=({ACTION_DIM},), dtype=torch.float32); got {got}."
             )
-        self.sim.apply_action(action.detach().cpu().numpy())
-        self.step_count += 1
-        success = bool(self.skill.success_fn(self.sim, self.episode_info))
-        truncated = self.step_count >= self.skill.horizon and not success
+        success, truncated = self.advance(action.detach().cpu().numpy())
         # One allocation for all per-step flags (small-tensor creation dominates the step cost).
         flags = torch.tensor(
             [[success], [success], [truncated], [success or truncated]], device=self.device
@@ -209,11 +225,15 @@ class TabletopEnv(EnvBase):
         )
         return out
 
-    def _render_image(self) -> torch.Tensor:
+    def render_into(self, out: np.ndarray) -> None:
+        """Renders the agentview frame into ``out`` (uint8 ``[H, W, 3]``)."""
         if not self.lighting.is_static or self.step_count == 0:
             self.sim.set_lights(self.lighting(self.step_count))
         self._renderer.update_scene(self.sim.data, camera=self._camera)
-        self._renderer.render(out=self._frame)
+        self._renderer.render(out=out)
+
+    def _render_image(self) -> torch.Tensor:
+        self.render_into(self._frame)
         img = torch.from_numpy(self._frame.transpose(2, 0, 1).copy())
         return img if self.device.type == "cpu" else img.to(self.device)
 

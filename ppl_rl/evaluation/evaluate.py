@@ -195,6 +195,8 @@ class EvalResult:
         seeds: per-episode env seed (the initial state).
         wall_time_s: wall time of the whole evaluation.
         videos: paths of the videos written.
+        action_digests: per-episode sha256 of the executed actions (float32 bytes, in order):
+            two evaluations acted alike on an episode exactly when its digests are equal.
     """
 
     success_rate: float
@@ -206,6 +208,7 @@ class EvalResult:
     seeds: list[int]
     wall_time_s: float
     videos: list[str] = field(default_factory=list)
+    action_digests: list[str] = field(default_factory=list)
 
     @property
     def episodes_per_s(self) -> float:
@@ -257,6 +260,10 @@ def _wrap_env(env: EnvBase, seeds: Sequence[int], max_steps: int | None) -> Tran
     return TransformedEnv(env, Compose(*transforms), auto_unwrap=False)
 
 
+def _actions_digest(actions: torch.Tensor) -> str:
+    return hashlib.sha256(actions.detach().to(torch.float32).contiguous().numpy().tobytes()).hexdigest()
+
+
 def _split_trajectories(batch: TensorDictBase) -> list[TensorDictBase]:
     # traj_format="cat": trajectories are contiguous along time, delimited by traj_ids.
     ids = batch.get(("collector", "traj_ids"))
@@ -288,6 +295,9 @@ def evaluate_policy(
             training flag is restored afterwards).
         env_fn: a callable building the env (a fresh one is built and closed), or an env
             instance (reused and left open; its generator is left seeded by the last episode).
+            An env instance of batch size ``[N]`` over a
+            :class:`~ppl_rl.envs.TabletopBatchEnv` runs N episodes at a time (same seeds, same
+            per-episode sampling noise, same results as one at a time).
         n_episodes: number of episodes (initial states).
         seed: evaluation seed; episode ``e`` uses ``episode_seeds(seed, skill, n)[e]``.
         max_steps: cap on control steps per episode (``None``: the env's own horizon).
@@ -319,6 +329,9 @@ def evaluate_policy(
         raise ValueError("n_video > 0 needs a video_dir.")
     seeds = episode_seeds(seed, skill, n_episodes)
     own_env = not isinstance(env_fn, EnvBase)
+    if not own_env and env_fn.batch_size:
+        return _evaluate_batched(policy, env_fn, seeds, max_steps=max_steps, video_dir=video_dir, n_video=n_video,
+                                 skill=skill, progress=progress, video_fps=video_fps, desc=desc)
     base_env = env_fn() if own_env else env_fn
     if not isinstance(base_env, EnvBase):
         raise TypeError(f"env_fn must build a torchrl EnvBase, got {type(base_env).__name__}.")
@@ -392,11 +405,13 @@ def evaluate_policy(
     successes: list[bool] = []
     lengths: list[int] = []
     videos: list[str] = []
+    digests: list[str] = []
     for e, s in enumerate(seeds):
         traj = by_seed[s].pop(0)
         ok = bool(traj.get(("next", keys.SUCCESS)).any())
         successes.append(ok)
         lengths.append(int(traj.shape[0]))
+        digests.append(_actions_digest(traj.get(keys.ACTION)))
         if e < n_video:
             frames = torch.cat([traj.get(keys.IMAGE), traj.get(("next", keys.IMAGE))[-1:]], dim=0)
             name = f"{skill}_ep{e:03d}_seed{s}_{'ok' if ok else 'fail'}.mp4"
@@ -413,7 +428,100 @@ def evaluate_policy(
         seeds=seeds,
         wall_time_s=wall,
         videos=videos,
+        action_digests=digests,
     )
+
+
+def _batched_base(env: EnvBase):
+    base = env
+    while not hasattr(base, "set_seeds") and hasattr(base, "base_env"):
+        base = base.base_env
+    if not hasattr(base, "set_seeds") or len(env.batch_size) != 1:
+        raise TypeError(
+            f"batched evaluation needs an env of batch size [N] over a base env with set_seeds() "
+            f"(ppl_rl.envs.TabletopBatchEnv); got {type(base).__name__} with batch size {tuple(env.batch_size)}."
+        )
+    return base
+
+
+def _set_episode_seeds(policy: Policy, seeds: Sequence[int]) -> None:
+    # Every sub-module that samples (the diffusion actor) gets one generator per batch row.
+    modules = policy.modules() if isinstance(policy, torch.nn.Module) else [policy]
+    for m in modules:
+        if hasattr(m, "set_episode_seeds"):
+            m.set_episode_seeds(seeds)
+
+
+def _evaluate_batched(policy: Policy, env: EnvBase, seeds: list[int], max_steps: int | None, video_dir, n_video: int,
+                      skill, progress: bool, video_fps: int, desc: str | None) -> EvalResult:
+    """:func:`evaluate_policy` over an env of batch size ``[N]``: N episodes at a time, in lock step.
+
+    Round ``r`` seeds element ``i`` with ``seeds[r * N + i]`` (the last round repeats its last
+    seed in unused elements, whose episodes are discarded) and rolls out with TorchRL's partial
+    steps (``break_when_all_done``): a finished element is no longer stepped. Each element's
+    sampling noise comes from its own generator seeded with its episode seed, the same stream a
+    one-at-a-time evaluation seeds, so an episode does not depend on which episodes run beside it.
+
+    Why not a :class:`~torchrl.collectors.Collector`: it resets finished elements at once and so
+    starts episodes past the fixed list; the lock-step rollout runs exactly the seeded ones.
+    """
+    base = _batched_base(env)
+    n_envs = env.batch_size[0]
+    horizon = getattr(getattr(base, "skill", None), "horizon", None)
+    steps = max_steps or horizon
+    if steps is None:
+        raise ValueError("batched evaluation needs max_steps when the env has no skill horizon.")
+    if max_steps is not None and max_steps <= 0:
+        raise ValueError(f"max_steps must be > 0, got {max_steps}.")
+    if not _has_key(env.full_observation_spec, keys.SUCCESS):
+        raise ValueError(f"The env has no '{keys.SUCCESS}' entry in its observation spec.")
+    if n_video and not _has_key(env.observation_spec, keys.IMAGE):
+        raise ValueError(f"n_video > 0 needs {keys.IMAGE} in the env's observations (render=True).")
+    if not _has_key(env.observation_spec, "is_init"):
+        env = TransformedEnv(env, InitTracker(), auto_unwrap=False)
+    was_training = policy.training if isinstance(policy, torch.nn.Module) else None
+    if was_training:
+        policy.eval()
+    successes: list[bool] = []
+    lengths: list[int] = []
+    videos: list[str] = []
+    digests: list[str] = []
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(seeds), desc=desc or f"eval {skill}", disable=not progress, leave=False)
+    try:
+        with (torch.random.fork_rng(devices=[]), torch.no_grad(),
+              set_exploration_type(ExplorationType.DETERMINISTIC)):
+            for start in range(0, len(seeds), n_envs):
+                chunk = seeds[start:start + n_envs]
+                run = chunk + [chunk[-1]] * (n_envs - len(chunk))
+                base.set_seeds(run)
+                _set_episode_seeds(policy, run)
+                td = env.rollout(steps, policy, break_when_any_done=False, break_when_all_done=True)
+                done = td.get(("next", keys.DONE)).reshape(n_envs, td.shape[1])
+                ok = td.get(("next", keys.SUCCESS)).reshape(n_envs, td.shape[1]).any(-1)
+                for i, s in enumerate(chunk):
+                    e = start + i
+                    length = int(done[i].int().argmax()) + 1 if bool(done[i].any()) else td.shape[1]
+                    successes.append(bool(ok[i]))
+                    lengths.append(length)
+                    digests.append(_actions_digest(td[i, :length].get(keys.ACTION)))
+                    if e < n_video:
+                        frames = torch.cat([td[i, :length].get(keys.IMAGE), td[i, length - 1:length].get(
+                            ("next", keys.IMAGE))], dim=0)
+                        name = f"{skill}_ep{e:03d}_seed{s}_{'ok' if successes[-1] else 'fail'}.mp4"
+                        videos.append(str(write_video(frames, Path(video_dir) / name, fps=video_fps)))
+                bar.update(len(chunk))
+    finally:
+        bar.close()
+        if was_training:
+            policy.train()
+        _set_episode_seeds(policy, None)
+    wall = time.perf_counter() - t0
+    k = int(sum(successes))
+    lo, hi = wilson_interval(k, len(seeds))
+    return EvalResult(success_rate=k / len(seeds), ci_low=lo, ci_high=hi, n=len(seeds), successes=successes,
+                      episode_lengths=lengths, seeds=seeds, wall_time_s=wall, videos=videos,
+                      action_digests=digests)
 
 
 def evaluate_skills(

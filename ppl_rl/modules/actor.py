@@ -300,6 +300,7 @@ class DiffusionPolicy(nn.Module):
         obs: Mapping | TensorDictBase,
         prompt: Tensor | None = None,
         generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
     ) -> Tensor:
         """Sample an action chunk with DDIM, reusing the condition cache across steps.
 
@@ -307,6 +308,8 @@ class DiffusionPolicy(nn.Module):
             obs: observation batch with the keys of :attr:`obs_keys`.
             prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
             generator: seeded ``torch.Generator`` for the initial noise (deterministic sampling).
+            noise: the initial noise ``[B, horizon, A]`` itself (then ``generator`` is unused:
+                DDIM with ``eta = 0`` draws nothing after it).
 
         Returns:
             Unnormalised actions ``[B, horizon, A]``; the chunk starts at the last observation step.
@@ -315,12 +318,13 @@ class DiffusionPolicy(nn.Module):
         cond = self.encode_obs(obs)
         scheduler = self.inference_scheduler
         cache = self.model.precompute_steps(self.model.encode_condition(cond, prompt), scheduler.timesteps)
-        sample = torch.randn(
-            (cond.shape[0], c.horizon, c.action_dim),
-            generator=generator,
-            device=self.device,
-            dtype=cond.dtype,
-        )
+        shape = (cond.shape[0], c.horizon, c.action_dim)
+        if noise is not None:
+            if tuple(noise.shape) != shape:
+                raise ValueError(f"noise must be {list(shape)}, got {list(noise.shape)}")
+            sample = noise.to(device=self.device, dtype=cond.dtype)
+        else:
+            sample = torch.randn(shape, generator=generator, device=self.device, dtype=cond.dtype)
         for t in scheduler.timesteps:
             model_out = self.model.denoise(sample, t, cache)
             sample = scheduler.step(model_out, t, sample, generator=generator, return_dict=False)[0]
@@ -345,6 +349,12 @@ class DiffusionActor(TensorDictModuleBase):
             Defaults to ``True``.
         seed: seed of a private ``torch.Generator`` for deterministic sampling (``None``: the
             global RNG). :meth:`reset` with a seed restarts it.
+        min_plan_rows: a planning call with fewer rows is padded (copies of its first row,
+            discarded) to this many. MKL's float32 GEMM takes another path, with other rounding,
+            for very small row counts (measured here: ``M < 16`` rows for 384-wide inputs), so
+            without padding a chunk planned alone would differ in the last bits from the same
+            chunk planned beside others, and a batched evaluation would not reproduce a
+            one-at-a-time one. Defaults to 16; 1 disables it.
 
     Example:
         >>> policy = DiffusionPolicy(state_dim=10, action_dim=4, embed_dim=32, n_layers=1)
@@ -364,8 +374,12 @@ class DiffusionActor(TensorDictModuleBase):
         n_action_steps: int | None = None,
         use_prompt: bool = True,
         seed: int | None = None,
+        min_plan_rows: int = 16,
     ) -> None:
         super().__init__()
+        if min_plan_rows < 1:
+            raise ValueError(f"min_plan_rows must be >= 1, got {min_plan_rows}")
+        self.min_plan_rows = int(min_plan_rows)
         self.policy = policy
         self.prompt_module = prompt_module
         self.n_action_steps = n_action_steps or policy.config.n_action_steps
@@ -383,7 +397,19 @@ class DiffusionActor(TensorDictModuleBase):
         self._seed = seed
         self._chunk: Tensor | None = None
         self._step: Tensor | None = None
+        self._row_generators: list[torch.Generator] | None = None
         self.reset(seed)
+
+    def set_episode_seeds(self, seeds: list[int] | None) -> None:
+        """One sampling generator per batch row, seeded with that row's episode seed.
+
+        Row ``i`` then draws its noise from its own stream, so a batched evaluation gives each
+        episode the noise a one-at-a-time evaluation gives it (which seeds the global generator
+        with the episode seed), whatever runs in the other rows. ``None`` restores the default.
+        """
+        self._row_generators = None if seeds is None else [
+            torch.Generator(device=self.policy.device).manual_seed(int(s)) for s in seeds
+        ]
 
     def reset(self, seed: int | None = None) -> None:
         """Empty the action queue (and restart the sampling generator when seeded)."""
@@ -393,7 +419,19 @@ class DiffusionActor(TensorDictModuleBase):
             self._seed = seed
             self.generator = torch.Generator(device=self.policy.device).manual_seed(seed)
 
-    def _plan(self, td: TensorDictBase) -> Tensor:
+    def _plan(self, td: TensorDictBase, rows: Tensor, pad: int) -> Tensor:
+        c = self.policy.config
+        shape = (c.horizon, c.action_dim)
+        if self._row_generators is not None:
+            if len(self._row_generators) <= int(rows.max()):
+                raise ValueError(f"set_episode_seeds gave {len(self._row_generators)} generators for a batch "
+                                 f"with row {int(rows.max())}")
+            noise = [torch.randn(shape, generator=self._row_generators[i], device=self.policy.device)
+                     for i in rows.tolist()]
+        else:
+            noise = list(torch.randn((rows.numel(), *shape), generator=self.generator, device=self.policy.device))
+        # Padding rows draw nothing: the real rows' streams do not depend on the padding.
+        noise = torch.stack(noise + [torch.zeros(shape, device=self.policy.device)] * pad)
         prompt = None
         if self.prompt_module is not None:
             td = self.prompt_module(td)
@@ -401,7 +439,7 @@ class DiffusionActor(TensorDictModuleBase):
             prompt = td.get(PROMPT, None)
         elif self.use_prompt:
             prompt = td.get(PROMPT, None)
-        return self.policy.predict_chunk(td, prompt=prompt, generator=self.generator)
+        return self.policy.predict_chunk(td, prompt=prompt, noise=noise)
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -419,11 +457,15 @@ class DiffusionActor(TensorDictModuleBase):
         if need.any():
             # The whole step is passed on (not only `in_keys`): the prompt module may read keys
             # decided after construction (the skill id once the pool is switched to "scoped").
-            sub = flat.exclude("next")
             idx = need.nonzero().squeeze(-1)
-            if idx.numel() < n:
-                sub = sub[idx]
-            self._chunk[idx] = self._plan(sub.clone(False)).to(self._chunk.dtype)
+            # Padding rows (copies of the first) up to `min_plan_rows`: see the class docstring.
+            pad = max(self.min_plan_rows - idx.numel(), 0)
+            rows = torch.cat([idx, idx[:1].expand(pad)]) if pad else idx
+            sub = flat.exclude("next")
+            if rows.numel() != n or pad:
+                sub = sub[rows]
+            chunk = self._plan(sub.clone(False), idx, pad)
+            self._chunk[idx] = chunk[: idx.numel()].to(self._chunk.dtype)
             self._step[idx] = 0
         action = self._chunk[torch.arange(n, device=self._chunk.device), self._step]
         self._step += 1

@@ -1,0 +1,181 @@
+"""N simulators of one skill stepped inside one TorchRL env (batch size ``[N]``).
+
+Evaluation runs many seeded episodes of the same skill; stepping them together amortises the
+per-step cost of TensorDict bookkeeping and of the env transforms (flow, frame history) over the
+batch, and lets the policy plan every episode's action chunk in one call.
+
+Why not :class:`torchrl.envs.SerialEnv`: it steps N full ``TabletopEnv`` instances and stacks N
+TensorDicts per step; here the simulators are stepped directly and one TensorDict is built for
+the batch (``benchmarks/bench_eval.py`` prints both env-step rates side by side).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import NonTensorData, TensorDict, TensorDictBase
+from torchrl.envs import EnvBase
+
+from ppl_rl import keys
+from ppl_rl.envs.skills import SkillSpec
+from ppl_rl.envs.tabletop import ACTION_DIM, TabletopEnv
+
+__all__ = ["TabletopBatchEnv"]
+
+
+class TabletopBatchEnv(EnvBase):
+    """``n_envs`` episodes of one tabletop skill, stepped together (batch size ``[n_envs]``).
+
+    Each element is a :class:`~ppl_rl.envs.tabletop.TabletopEnv` simulator with its own
+    initial-state generator, so element ``i`` seeded with ``s`` (:meth:`set_seeds`) draws the very
+    initial state a single ``TabletopEnv`` seeded with ``s`` draws, and steps the same physics.
+    Keys, shapes (with a leading ``[n_envs]``) and done semantics are those of ``TabletopEnv``.
+
+    Supports TorchRL's partial resets (``"_reset"`` ``[n_envs, 1]``) and partial steps
+    (``"_step"``, written by ``rollout(..., break_when_all_done=True)``): elements that are not
+    stepped keep their state and repeat their last observation.
+
+    Args:
+        skill: the :class:`~ppl_rl.envs.skills.SkillSpec` to run.
+        n_envs: number of simulators (``>= 1``).
+        image_size: rendered image size. Defaults to 64.
+        lighting: lighting preset or schedule. Defaults to ``"warm"``.
+        render: render ``keys.IMAGE``. Defaults to ``True``.
+        seed: element ``i`` is seeded with ``seed + i``. Defaults to ``None`` (``0 + i``).
+        device: device of the output tensors. Defaults to ``"cpu"``.
+        n_substeps: physics steps per control step. Defaults to 10.
+        suite_name: name of the suite the skill comes from.
+
+    Example:
+        >>> from ppl_rl.envs import make_env
+        >>> env = make_env(skill="grasp_cube", render=False, n_envs=3)
+        >>> env.set_seeds([11, 12, 13])
+        >>> env.rollout(4)["next", "observation", "state"].shape
+        torch.Size([3, 4, 31])
+    """
+
+    def __init__(
+        self,
+        skill: SkillSpec,
+        n_envs: int,
+        image_size: int = 64,
+        lighting: str = "warm",
+        render: bool = True,
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+        n_substeps: int = 10,
+        suite_name: str = "tabletop",
+    ) -> None:
+        if not isinstance(n_envs, int) or n_envs < 1:
+            raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}.")
+        super().__init__(device=device, batch_size=torch.Size([n_envs]))
+        self.skill = skill
+        self.n_envs = n_envs
+        self.render_images = bool(render)
+        self.image_size = image_size
+        self.envs = [
+            TabletopEnv(skill, image_size=image_size, lighting=lighting, render=render, seed=None,
+                        device="cpu", n_substeps=n_substeps, suite_name=suite_name)
+            for _ in range(n_envs)
+        ]
+        self.state_dim = self.envs[0].state_dim
+        self.action_dim = ACTION_DIM
+        self._frames = np.zeros((n_envs, image_size, image_size, 3), dtype=np.uint8)
+        self._states = np.zeros((n_envs, self.state_dim), dtype=np.float32)
+        self._done = np.zeros(n_envs, dtype=bool)
+        self._success = np.zeros(n_envs, dtype=bool)
+        self._truncated = np.zeros(n_envs, dtype=bool)
+        self._skill_id = torch.full((n_envs, 1), skill.index, dtype=torch.int64, device=self.device)
+        one = self.envs[0]
+        self.observation_spec = one.observation_spec.expand(n_envs).to(self.device)
+        self.action_spec = one.action_spec.expand(n_envs, ACTION_DIM).to(self.device)
+        self.reward_spec = one.reward_spec.expand(n_envs, 1).to(self.device)
+        self.done_spec = one.done_spec.expand(n_envs).to(self.device)
+        self._set_seed(seed)
+
+    # --- seeding ------------------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        base = 0 if seed is None else int(seed)
+        self.set_seeds([base + i for i in range(self.n_envs)])
+
+    def set_seeds(self, seeds: Sequence[int]) -> None:
+        """Seeds element ``i`` with ``seeds[i]``: its next reset draws that seed's initial state."""
+        if len(seeds) != self.n_envs:
+            raise ValueError(f"set_seeds needs {self.n_envs} seeds (one per element), got {len(seeds)}.")
+        for env, s in zip(self.envs, seeds):
+            env._set_seed(int(s))
+
+    @property
+    def seed_values(self) -> list[int]:
+        """The seed each element was last seeded with."""
+        return [env.seed_value for env in self.envs]
+
+    # --- EnvBase API --------------------------------------------------------------------
+    def _mask(self, td: TensorDictBase | None, key: str) -> np.ndarray:
+        if td is None or key not in td.keys():
+            return np.ones(self.n_envs, dtype=bool)
+        return td.get(key).reshape(self.n_envs, -1).any(-1).cpu().numpy()
+
+    def _refresh(self, i: int) -> None:
+        env = self.envs[i]
+        self._states[i] = env.sim.state()
+        if self.render_images:
+            env.render_into(self._frames[i])
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        for i in np.flatnonzero(self._mask(tensordict, "_reset")):
+            self._success[i] = self.envs[i].begin_episode()
+            self._done[i] = self._truncated[i] = False
+            self._refresh(i)
+        false = torch.zeros(self.n_envs, 1, dtype=torch.bool, device=self.device)
+        return self._observe({keys.DONE: false, keys.TERMINATED: false.clone(), keys.TRUNCATED: false.clone()})
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(keys.ACTION)
+        if not isinstance(action, torch.Tensor) or action.shape != (self.n_envs, ACTION_DIM) or \
+                action.dtype != torch.float32:
+            got = (f"shape={tuple(action.shape)}, dtype={action.dtype}" if isinstance(action, torch.Tensor)
+                   else type(action).__name__)
+            raise ValueError(f"{type(self).__name__} expects {keys.ACTION!r} float32 of shape "
+                             f"({self.n_envs}, {ACTION_DIM}); got {got}.")
+        actions = action.detach().cpu().numpy()
+        for i in np.flatnonzero(self._mask(tensordict, "_step")):
+            self._success[i], self._truncated[i] = self.envs[i].advance(actions[i])
+            self._done[i] = self._success[i] or self._truncated[i]
+            self._refresh(i)
+        flags = torch.from_numpy(np.stack([self._success, self._truncated, self._done])).to(self.device)
+        success, truncated, done = flags.unsqueeze(-1).unbind(0)
+        return self._observe({keys.REWARD: success.to(torch.float32), keys.TERMINATED: success.clone(),
+                              keys.TRUNCATED: truncated, keys.DONE: done})
+
+    def _observe(self, extra: dict[str, torch.Tensor]) -> TensorDict:
+        n = torch.Size([self.n_envs])
+        obs = {"state": torch.from_numpy(self._states.copy()).to(self.device)}
+        if self.render_images:
+            img = torch.from_numpy(np.ascontiguousarray(self._frames.transpose(0, 3, 1, 2)))
+            obs["image"] = TensorDict._new_unsafe({"agentview": img.to(self.device)}, batch_size=n,
+                                                  device=self.device)
+        success = torch.from_numpy(self._success.copy()).to(self.device).unsqueeze(-1)
+        return TensorDict._new_unsafe(
+            {
+                keys.OBSERVATION: TensorDict._new_unsafe(obs, batch_size=n, device=self.device),
+                keys.SKILL_ID: self._skill_id.clone(),
+                keys.SUCCESS: success,
+                keys.INSTRUCTION: NonTensorData(self.skill.instruction, batch_size=n, device=self.device),
+                **extra,
+            },
+            batch_size=n,
+            device=self.device,
+        )
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        for env in self.envs:
+            if not env.is_closed:
+                env.close(raise_if_closed=False)
+        super().close(raise_if_closed=raise_if_closed)
