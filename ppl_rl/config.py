@@ -73,6 +73,10 @@ class PolicyConfig:
     use_image: bool = False
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
+    #: What the denoiser predicts: ``sample`` (the clean action chunk) or ``epsilon`` (the noise).
+    #: ``sample`` by measurement (docs/LEARNING.md): one skill from scratch, batch 64, success
+    #: 0.85 against 0.25 for ``epsilon`` after 3000 steps.
+    prediction_type: str = "sample"
     ema_decay: float = 0.995
 
 
@@ -124,6 +128,9 @@ class EvalConfig:
     #: FWT checkpoints per lifelong stage (evaluated on the stage's skill).
     checkpoints_per_stage: int = 2
     videos: int = 0
+    #: Episodes run at once (simulators in one batched env, one policy call per chunk for all of
+    #: them). Results do not depend on it (same seeds, same per-episode noise, bit for bit).
+    n_envs: int = 25
 
 
 @dataclass
@@ -224,6 +231,9 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
     _check_choice("method", cfg.method, METHODS)
     _check_choice("logger", cfg.logger, LOGGERS)
     _check_choice("prompt.query", cfg.prompt.query, ("text_flow", "text"))
+    _check_choice("policy.prediction_type", cfg.policy.prediction_type, ("sample", "epsilon"))
+    if cfg.eval.n_envs < 1:
+        raise ValueError(f"eval.n_envs must be >= 1, got {cfg.eval.n_envs}")
     for mode in cfg.prompt.modes:
         _check_choice("prompt mode", mode, ("scoped", "open"))
     if cfg.train.lr_lifelong is None:

@@ -54,7 +54,7 @@ LIFELONG_ONLY_KEYS = (
     "prompt.m_new", "prompt.modes",
     "baseline.lora_rank", "baseline.er_episodes_per_skill", "baseline.er_replay_fraction",
     "train.lifelong_steps", "train.lr_lifelong",
-    "eval.videos",
+    "eval.videos", "eval.n_envs",
 )
 
 
@@ -153,10 +153,12 @@ class LifelongExperiment:
         # seed=None: the evaluator reseeds the global generator at every episode, so each episode
         # is reproducible on its own whatever the order of evaluation.
         policy = self.strategy.eval_policy(self.text, skill, sid, mode=mode, seed=None)
-        env = make_policy_env(cfg, skill, lighting=lighting, with_flow=self._needs_flow())
+        n = episodes or cfg.eval.episodes
+        videos = min(cfg.eval.videos, n)
+        # Images only where something reads them (flow, videos): rendering is most of an env step.
+        env = make_policy_env(cfg, skill, lighting=lighting, with_flow=self._needs_flow(),
+                              render=bool(videos), n_envs=min(cfg.eval.n_envs, n))
         try:
-            n = episodes or cfg.eval.episodes
-            videos = min(cfg.eval.videos, n)
             return evaluate_policy(policy, env, n, seed=cfg.eval.seed, skill=sid, progress=self.progress,
                                    desc=f"eval {skill} ({mode})", n_video=videos,
                                    video_dir=self.path / "videos" / tag / mode if videos else None)

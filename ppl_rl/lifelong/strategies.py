@@ -77,6 +77,7 @@ class Strategy:
                 moe_top_k=cfg.baseline.moe_top_k,
                 num_train_timesteps=p.num_train_timesteps,
                 num_inference_steps=p.num_inference_steps,
+                prediction_type=p.prediction_type,
             )
         )
         self.policy.set_normalization_stats(stats)

@@ -1,0 +1,111 @@
+"""Batched evaluation against one episode at a time, same policy, in one run.
+
+Prints:
+  * episodes/s of :func:`ppl_rl.evaluation.evaluate_policy` over ``--episodes`` seeded episodes,
+    one at a time (one ``TabletopEnv``, TorchRL collector) and batched (``TabletopBatchEnv`` of
+    ``--n-envs`` simulators, one policy call per chunk for all of them), with their ratio, and
+    whether every episode's success and action digest agree between the two;
+  * env steps/s with 64 px rendering and random actions: ``TabletopEnv.rollout``, TorchRL's
+    ``SerialEnv`` of N ``TabletopEnv`` and ``TabletopBatchEnv`` (steps of all elements counted),
+    per core used (``torch.get_num_threads()``).
+
+The policy is the default profile's PPL policy (4 layers, width 128, text-flow prompt query) with
+its initial weights: evaluation cost does not depend on what the weights are, and episodes then
+run to the skill's horizon (the slowest case).
+
+Usage::
+
+    python benchmarks/bench_eval.py [--episodes 20] [--n-envs 20] [--skill grasp_cube] [--method ppl]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch
+from torchrl.envs import SerialEnv
+
+from ppl_rl import keys
+from ppl_rl.builders import make_policy_env, make_text_encoder
+from ppl_rl.config import load_config
+from ppl_rl.envs import make_env
+from ppl_rl.evaluation import evaluate_policy
+from ppl_rl.lifelong.strategies import make_strategy
+
+
+def _policy(method: str, skill: str):
+    cfg = load_config([f"method={method}", "text_encoder=tiny-clip"])
+    torch.manual_seed(0)
+    text = make_text_encoder(cfg)
+    s_dim, a_dim = 31, 4
+    ones = {"min": -torch.ones(s_dim), "max": torch.ones(s_dim), "mean": torch.zeros(s_dim), "std": torch.ones(s_dim)}
+    stats = {keys.STATE: ones, keys.ACTION: {k: v[:a_dim] for k, v in ones.items()}}
+    strategy = make_strategy(cfg, s_dim, a_dim, text.embed_dim, stats)
+    strategy.setup_pretrain()
+    strategy.register_skill(skill, 0)
+    strategy.modules.eval()
+    mode = "scoped" if strategy.uses_prompts else "open"
+    flow = getattr(strategy, "query", None) is not None and strategy.query.uses_flow
+    return cfg, (lambda: strategy.eval_policy(text, skill, 0, mode=mode)), flow
+
+
+def _env_rates(skill: str, n_envs: int, steps: int) -> dict[str, float]:
+    out = {}
+    env = make_env(skill=skill, image_size=64)
+    env.rollout(10)
+    t0 = time.perf_counter()
+    td = env.rollout(steps, break_when_any_done=False)
+    out["TabletopEnv.rollout"] = td.numel() / (time.perf_counter() - t0)
+    env.close()
+    serial = SerialEnv(n_envs, lambda: make_env(skill=skill, image_size=64))
+    serial.rollout(2)
+    t0 = time.perf_counter()
+    td = serial.rollout(max(steps // n_envs, 10), break_when_any_done=False)
+    out[f"SerialEnv x{n_envs}"] = td.numel() / (time.perf_counter() - t0)
+    serial.close()
+    batch = make_env(skill=skill, image_size=64, n_envs=n_envs)
+    batch.rollout(2)
+    t0 = time.perf_counter()
+    td = batch.rollout(max(steps // n_envs, 10), break_when_any_done=False)
+    out[f"TabletopBatchEnv x{n_envs}"] = td.numel() / (time.perf_counter() - t0)
+    batch.close()
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--n-envs", type=int, default=20)
+    parser.add_argument("--skill", default="grasp_cube")
+    parser.add_argument("--method", default="ppl")
+    parser.add_argument("--env-steps", type=int, default=2000)
+    args = parser.parse_args()
+
+    cfg, make_policy, flow = _policy(args.method, args.skill)
+    rows = {}
+    for label, n_envs in (("one at a time", None), (f"batched, N={args.n_envs}", args.n_envs)):
+        env = make_policy_env(cfg, args.skill, with_flow=flow, n_envs=n_envs)
+        res = evaluate_policy(make_policy(), env, args.episodes, seed=0, skill=0, progress=False)
+        env.close()
+        rows[label] = res
+    (l1, r1), (l2, r2) = rows.items()
+    threads = torch.get_num_threads()
+    print(f"policy: {args.method}, default profile size; skill {args.skill}; {args.episodes} episodes; "
+          f"{threads} threads")
+    for label, r in rows.items():
+        print(f"  {label:>20}: {r.episodes_per_s:7.2f} episodes/s  ({r.wall_time_s:6.1f} s, "
+              f"{sum(r.episode_lengths)} env steps)")
+    print(f"  ratio batched / one at a time: {r2.episodes_per_s / r1.episodes_per_s:.1f}x")
+    same = r1.successes == r2.successes and r1.action_digests == r2.action_digests
+    print(f"  every episode's success and action digest equal: {same}")
+    print("env steps/s, 64 px rendering, random actions:")
+    for label, rate in _env_rates(args.skill, args.n_envs, args.env_steps).items():
+        print(f"  {label:>24}: {rate:8.0f} steps/s  ({rate / threads:6.0f} per thread)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""Batched evaluation gives every episode the result it gets one at a time, bit for bit."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ppl_rl import keys
+from ppl_rl.builders import make_policy_env, make_text_encoder
+from ppl_rl.config import load_config
+from ppl_rl.evaluation import evaluate_policy
+from ppl_rl.lifelong.strategies import make_strategy
+
+
+@pytest.fixture(scope="module")
+def ppl_policy():
+    cfg = load_config(["profile=smoke", "method=ppl"])
+    torch.manual_seed(0)
+    text = make_text_encoder(cfg)
+    s_dim, a_dim = 31, 4
+    ones = {"min": -torch.ones(s_dim), "max": torch.ones(s_dim), "mean": torch.zeros(s_dim), "std": torch.ones(s_dim)}
+    stats = {keys.STATE: ones, keys.ACTION: {k: v[:a_dim] for k, v in ones.items()}}
+    strategy = make_strategy(cfg, s_dim, a_dim, text.embed_dim, stats)
+    strategy.setup_pretrain()
+    strategy.register_skill("press_button", 0)
+    strategy.modules.eval()
+    return cfg, lambda: strategy.eval_policy(text, "press_button", 0, mode="scoped")
+
+
+def _run(cfg, make_policy, n_envs, episodes=20):
+    env = make_policy_env(cfg, "press_button", with_flow=True, n_envs=n_envs)
+    try:
+        return evaluate_policy(make_policy(), env, episodes, seed=7, skill=3, progress=False)
+    finally:
+        env.close()
+
+
+def test_same_episodes_at_any_batch_size(ppl_policy):
+    cfg, make_policy = ppl_policy
+    one = _run(cfg, make_policy, None)  # one at a time, through the collector
+    assert len(set(one.action_digests)) == 20  # the episodes differ from each other
+    for n_envs in (1, 20, 7):  # 7: the last round is padded with a repeated seed
+        batched = _run(cfg, make_policy, n_envs)
+        assert batched.seeds == one.seeds
+        assert batched.successes == one.successes
+        assert batched.episode_lengths == one.episode_lengths
+        assert batched.action_digests == one.action_digests, f"n_envs={n_envs}"
+
+
+def test_neighbours_do_not_matter(ppl_policy):
+    # Episode e of a 20-episode evaluation is episode e of the first 5: the rows beside it differ.
+    cfg, make_policy = ppl_policy
+    full = _run(cfg, make_policy, 20)
+    head = _run(cfg, make_policy, 20, episodes=5)
+    assert head.action_digests == full.action_digests[:5]
