@@ -12,6 +12,7 @@ overrides are applied on top of it.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -56,6 +57,9 @@ class DataConfig:
     lifelong_episodes: int = 50
     seed: int = 0
     flow_backend: str = "dis"
+    #: Action labels learned: ``executed`` (the expert's noisy executed actions) or ``clean`` (its
+    #: intended actions before the noise, executed noisily: DART-style). See docs/LEARNING.md.
+    action_label: str = "executed"
     #: Restrict the suite's skills (empty: the suite's split).
     pretrain_skills: list[str] = field(default_factory=list)
     lifelong_skills: list[str] = field(default_factory=list)
@@ -194,9 +198,262 @@ PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
 }
 
 
-def _check_choice(name: str, value: str, valid: Sequence[str]) -> None:
+class ConfigError(ValueError):
+    """A setting the user gave is invalid: its message is one line, ``key=value: what is valid``.
+
+    A ``ValueError`` so that callers that caught the old errors keep working; the recipes report
+    it as ``error: <message>`` and exit with status 2 (:func:`ppl_rl.cli.run_cli`).
+    """
+
+
+def _show(value: Any) -> str:
+    """A value as it would be written on the command line (``[a,b]``, ``null``)."""
+    if OmegaConf.is_config(value):
+        value = OmegaConf.to_container(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_show(v) for v in value) + "]"
+    return "null" if value is None else str(value)
+
+
+def config_error(key: str, value: Any, what: str) -> ConfigError:
+    """The :class:`ConfigError` for ``key=value``; ``what`` says what is valid (one line).
+
+    Example:
+        >>> str(config_error("train.batch_size", 0, "must be an integer >= 1"))
+        'train.batch_size=0: must be an integer >= 1'
+    """
+    # One line whatever ``what`` holds: a message spread over lines would be cut by the caller.
+    what = " ".join(str(what).split())
+    return ConfigError(f"{key}={_show(value)}: {what}")
+
+
+def check_choice(key: str, value: Any, valid: Sequence[str], what: str | None = None) -> None:
+    """Raises :class:`ConfigError` unless ``value`` is one of ``valid``.
+
+    Args:
+        key: the dotted key, for the message.
+        value: the value given.
+        valid: the accepted values.
+        what: the noun in the message (default: the last part of ``key``).
+    """
     if value not in valid:
-        raise ValueError(f"unknown {name} {value!r}; valid: {', '.join(valid)}")
+        noun = what or key.rsplit(".", 1)[-1]
+        raise config_error(key, value, f"unknown {noun}; valid: {', '.join(map(str, valid))}")
+
+
+def check_int(key: str, value: Any, lo: int, hi: int | None = None, hi_name: str | None = None) -> None:
+    """Raises :class:`ConfigError` unless ``value`` is an integer in ``[lo, hi]``.
+
+    Args:
+        key: the dotted key, for the message.
+        value: the value given.
+        lo: the smallest valid value.
+        hi: the largest valid value (``None``: no bound).
+        hi_name: how to name ``hi`` in the message (``"eval.episodes=2"``; default: the number).
+    """
+    ok = isinstance(value, int) and not isinstance(value, bool) and value >= lo and (hi is None or value <= hi)
+    if not ok:
+        bound = f">= {lo}" if hi is None else f"in [{lo}, {hi_name or hi}]"
+        raise config_error(key, value, f"must be an integer {bound}")
+
+
+def check_float(key: str, value: Any, lo: float, hi: float | None = None, lo_open: bool = False,
+                hi_open: bool = False) -> None:
+    """Raises :class:`ConfigError` unless ``value`` is a finite number in the given interval.
+
+    Args:
+        key: the dotted key, for the message.
+        value: the value given.
+        lo: the lower bound.
+        hi: the upper bound (``None``: none).
+        lo_open: exclude ``lo`` itself (a learning rate must be > 0).
+        hi_open: exclude ``hi`` itself (an EMA decay of 1 never moves).
+    """
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > lo if lo_open else value >= lo)
+    if hi is not None:
+        ok = ok and (value < hi if hi_open else value <= hi)
+    if not ok:
+        if hi is None:
+            bound = f"{'>' if lo_open else '>='} {lo:g}"
+        else:
+            bound = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        raise config_error(key, value, f"must be a number {bound}")
+
+
+def check_skills(key: str, suite: Any, names: Sequence[str]) -> None:
+    """Raises :class:`ConfigError` unless every name is a skill of ``suite``, each given once.
+
+    Args:
+        key: the dotted key, for the message.
+        suite: a :class:`~ppl_rl.envs.Suite`.
+        names: skill names.
+    """
+    for name in names:
+        try:
+            suite.skill(name)
+        except KeyError as err:  # its message lists the valid names
+            raise config_error(key, names, err.args[0]) from None
+    repeated = sorted({n for n in names if list(names).count(n) > 1})
+    if repeated:
+        raise config_error(key, names, f"skills {repeated} are given more than once")
+
+
+def _check_device(device: str) -> None:
+    import torch  # only for a device other than the CPU: the config stays light otherwise
+
+    valid = "valid: cpu, cuda, cuda:<index>, mps"
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise config_error("device", device, f"not a device; {valid}") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise config_error("device", device, "CUDA is not available (CPU-only torch or no GPU); use device=cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise config_error("device", device, f"this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise config_error("device", device, "MPS is not available on this machine; use device=cpu")
+    elif dev.type != "cpu":
+        raise config_error("device", device, f"unsupported device type; {valid}")
+
+
+def validate_config(cfg: Config) -> None:
+    """Checks every setting of ``cfg``: choices, ranges, consistency, and what this machine offers.
+
+    Run by :func:`load_config`, so that a bad value is refused before any work (no run folder, no
+    demos, no training), not deep inside a library call hours later.
+
+    Args:
+        cfg: a merged configuration (``train.lr_lifelong`` may still be ``None``).
+
+    Raises:
+        ConfigError: the first invalid setting, as ``key=value: what is valid``.
+
+    Example:
+        >>> validate_config(load_config(["profile=smoke"]))
+    """
+    from ppl_rl.envs import get_suite, list_suites, valid_lighting
+    from ppl_rl.loggers import _WANDB_MODES
+    from ppl_rl.modules.flow import FLOW_BACKENDS
+    from ppl_rl.modules.text import TEXT_ENCODERS
+
+    # --- names
+    check_choice("method", cfg.method, METHODS)
+    check_choice("profile", cfg.profile, PROFILES)
+    check_choice("logger", cfg.logger, LOGGERS)
+    check_choice("wandb_mode", cfg.wandb_mode, (*_WANDB_MODES, "dryrun"), what="wandb mode")
+    check_choice("text_encoder", cfg.text_encoder, TEXT_ENCODERS, what="text encoder")
+    check_int("seed", cfg.seed, 0)
+    if cfg.device != "cpu":
+        _check_device(cfg.device)
+
+    # --- env
+    e = cfg.env
+    check_choice("env.suite", e.suite, list_suites())
+    # 8: the smallest image the tabletop renderer and the flow backends accept.
+    check_int("env.image_size", e.image_size, 8)
+    check_choice("env.lighting", e.lighting, valid_lighting())
+
+    # --- data
+    d = cfg.data
+    check_int("data.pretrain_episodes", d.pretrain_episodes, 1)
+    check_int("data.lifelong_episodes", d.lifelong_episodes, 1)
+    check_int("data.seed", d.seed, 0)
+    check_choice("data.flow_backend", d.flow_backend, FLOW_BACKENDS, what="flow backend")
+    suite = get_suite(e.suite)
+    check_skills("data.pretrain_skills", suite, list(d.pretrain_skills))
+    check_skills("data.lifelong_skills", suite, list(d.lifelong_skills))
+    # An empty list means the suite's split, so the overlap is between the lists actually used.
+    pre = list(d.pretrain_skills) or list(suite.pretrain_skills)
+    life = list(d.lifelong_skills) or list(suite.lifelong_skills)
+    overlap = sorted(set(pre) & set(life))
+    if overlap:
+        # Name the list the user gave (the other may be the suite's split).
+        if d.lifelong_skills:
+            raise config_error("data.lifelong_skills", life, f"skills {overlap} are also pre-training skills")
+        raise config_error("data.pretrain_skills", pre, f"skills {overlap} are also lifelong skills of the suite")
+
+    # --- policy
+    p = cfg.policy
+    check_int("policy.n_obs_steps", p.n_obs_steps, 1)
+    check_int("policy.horizon", p.horizon, 1)
+    check_int("policy.n_action_steps", p.n_action_steps, 1, p.horizon, f"policy.horizon={p.horizon}")
+    check_int("policy.n_layers", p.n_layers, 1)
+    check_int("policy.n_heads", p.n_heads, 1)
+    check_int("policy.d_model", p.d_model, 1)
+    if p.d_model % p.n_heads:
+        raise config_error("policy.d_model", p.d_model, f"must be divisible by policy.n_heads={p.n_heads}")
+    check_float("policy.dropout", p.dropout, 0.0, 1.0, hi_open=True)
+    check_int("policy.num_train_timesteps", p.num_train_timesteps, 1)
+    check_int("policy.num_inference_steps", p.num_inference_steps, 1, p.num_train_timesteps,
+              f"policy.num_train_timesteps={p.num_train_timesteps}")
+    check_choice("policy.prediction_type", p.prediction_type, ("sample", "epsilon"), what="prediction type")
+    check_float("policy.ema_decay", p.ema_decay, 0.0, 1.0, hi_open=True)
+
+    # --- prompt
+    q = cfg.prompt
+    if not (isinstance(q.prompt_length, int) and q.prompt_length >= 2 and q.prompt_length % 2 == 0):
+        raise config_error("prompt.prompt_length", q.prompt_length,
+                           "must be an even integer >= 2 (key and value halves)")
+    check_int("prompt.m_pre", q.m_pre, 1)
+    check_int("prompt.m_new", q.m_new, 1)
+    check_choice("prompt.query", q.query, ("text_flow", "text"))
+    check_int("prompt.query_dim", q.query_dim, 1)
+    if not q.modes:
+        raise config_error("prompt.modes", q.modes, "must name at least one of scoped, open")
+    for mode in q.modes:
+        if mode not in ("scoped", "open"):
+            raise config_error("prompt.modes", q.modes, f"unknown mode {mode!r}; valid: scoped, open")
+
+    # --- baselines
+    b = cfg.baseline
+    check_int("baseline.lora_rank", b.lora_rank, 1)
+    check_int("baseline.moe_experts", b.moe_experts, 1)
+    check_int("baseline.moe_top_k", b.moe_top_k, 1, b.moe_experts, f"baseline.moe_experts={b.moe_experts}")
+    check_int("baseline.er_episodes_per_skill", b.er_episodes_per_skill, 1)
+    check_float("baseline.er_replay_fraction", b.er_replay_fraction, 0.0, 1.0)
+
+    # --- training
+    t = cfg.train
+    check_int("train.batch_size", t.batch_size, 1)
+    check_int("train.pretrain_steps", t.pretrain_steps, 1)
+    check_int("train.lifelong_steps", t.lifelong_steps, 1)
+    check_float("train.lr_backbone", t.lr_backbone, 0.0, lo_open=True)
+    check_float("train.lr_prompt", t.lr_prompt, 0.0, lo_open=True)
+    if t.lr_lifelong is not None:
+        check_float("train.lr_lifelong", t.lr_lifelong, 0.0, lo_open=True)
+    check_float("train.weight_decay", t.weight_decay, 0.0)
+    check_int("train.warmup_steps", t.warmup_steps, 0)
+    # 0 would not switch clipping off: clip_grad_norm_ would scale every gradient to zero.
+    check_float("train.grad_clip", t.grad_clip, 0.0, lo_open=True)
+
+    # --- evaluation
+    v = cfg.eval
+    check_int("eval.episodes", v.episodes, 1)
+    check_int("eval.seed", v.seed, 0)
+    check_int("eval.checkpoints_per_stage", v.checkpoints_per_stage, 1)
+    check_int("eval.videos", v.videos, 0, v.episodes, f"eval.episodes={v.episodes}")
+    check_int("eval.n_envs", v.n_envs, 1)
+
+
+def _override_key(item: str) -> str:
+    return item.partition("=")[0].lstrip("+~")
+
+
+def _merge_error(err: Exception, overrides: Sequence[str]) -> ConfigError:
+    """A one-line :class:`ConfigError` from an OmegaConf merge error, naming the override."""
+    key = getattr(err, "full_key", None)
+    msg = getattr(err, "msg", None) or str(err)
+    msg = msg.splitlines()[0] if msg else type(err).__name__
+    if "is not a ListConfig" in msg:  # OmegaConf's words for a scalar given to a list field
+        msg = "must be a list, written [a,b]"
+    for item in overrides:
+        name = _override_key(item)
+        if key and (name == key or name.startswith(key + ".")):
+            return config_error(name, item.partition("=")[2], msg)
+    return ConfigError(f"{key}: {msg}" if key else f"invalid configuration override: {msg}")
 
 
 def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config:
@@ -210,6 +467,10 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
     Returns:
         The merged configuration as a :class:`Config` (an OmegaConf structured object).
 
+    Raises:
+        ConfigError: an override is malformed, names no setting, or gives an invalid value
+            (:func:`validate_config`); one line naming the key, the value and what is valid.
+
     Example:
         >>> cfg = load_config(["profile=smoke", "method=lora"])
         >>> cfg.train.pretrain_steps
@@ -218,35 +479,29 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
     overrides = list(overrides or [])
     for item in overrides:
         if "=" not in item:
-            raise ValueError(f"override {item!r} is not of the form key=value")
-    cli = OmegaConf.from_dotlist(overrides)
+            raise ConfigError(f"{item}: not of the form key=value")
+    try:
+        cli = OmegaConf.from_dotlist(overrides)
+    except Exception:  # a YAML syntax error: find the item that has it, for the message
+        for item in overrides:
+            try:
+                OmegaConf.from_dotlist([item])
+            except Exception as err:
+                first = (str(err).splitlines() or [type(err).__name__])[0]
+                raise ConfigError(f"{item}: cannot be parsed ({first})") from None
+        raise
     extra = OmegaConf.create(kwargs)
     profile = OmegaConf.select(cli, "profile", default=None) or extra.get("profile", "default")
-    _check_choice("profile", profile, PROFILES)
+    check_choice("profile", profile, PROFILES)
     base = OmegaConf.structured(Config)
     try:
         cfg = OmegaConf.merge(base, PROFILE_OVERRIDES[profile], {"profile": profile}, extra, cli)
     except Exception as err:  # omegaconf raises ConfigKeyError / ValidationError subclasses
-        raise ValueError(f"invalid configuration override: {err}") from err
-    _check_choice("method", cfg.method, METHODS)
-    _check_choice("logger", cfg.logger, LOGGERS)
-    _check_choice("prompt.query", cfg.prompt.query, ("text_flow", "text"))
-    _check_choice("policy.prediction_type", cfg.policy.prediction_type, ("sample", "epsilon"))
-    if cfg.eval.n_envs < 1:
-        raise ValueError(f"eval.n_envs must be >= 1, got {cfg.eval.n_envs}")
-    for mode in cfg.prompt.modes:
-        _check_choice("prompt mode", mode, ("scoped", "open"))
+        raise _merge_error(err, overrides) from err
     if cfg.train.lr_lifelong is None:
         # Stored resolved, so that a run's config.json names the learning rate it used.
         cfg.train.lr_lifelong = LIFELONG_LR.get(cfg.method, cfg.train.lr_backbone)
-    if cfg.policy.n_action_steps > cfg.policy.horizon:
-        raise ValueError(
-            f"policy.n_action_steps={cfg.policy.n_action_steps} exceeds policy.horizon={cfg.policy.horizon}"
-        )
-    if cfg.prompt.prompt_length % 2:
-        raise ValueError(f"prompt.prompt_length must be even (key and value halves), got {cfg.prompt.prompt_length}")
-    if cfg.policy.d_model % cfg.policy.n_heads:
-        raise ValueError(f"policy.d_model={cfg.policy.d_model} is not divisible by policy.n_heads={cfg.policy.n_heads}")
+    validate_config(cfg)  # type: ignore[arg-type]
     return cfg  # type: ignore[return-value]
 
 

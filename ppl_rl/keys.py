@@ -62,6 +62,9 @@ PROMPT_WEIGHTS = "prompt_weights"
 ACTION_CHUNK = ACTION_CHUNK_KEY
 #: Boolean ``[horizon]``: True where a window's action step is padding past the episode end.
 ACTION_IS_PAD = ACTION_IS_PAD_KEY
+#: The scripted expert's intended action before its exploration noise, float32 ``[A]`` (DART-style
+#: labels: the noisy ``ACTION`` is executed, this one can be learned; ``data.action_label=clean``).
+EXPERT_ACTION = "expert_action"
 #: Observation history for the diffusion actor, ``[n_obs_steps, S]``.
 STATE_HISTORY = (OBSERVATION, "state_history")
 

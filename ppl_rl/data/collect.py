@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from ppl_rl.data.storage import DemoWriter, check_target, skill_dir
-from ppl_rl.keys import ACTION, FLOW, IMAGE, SKILL_ID, STATE, SUCCESS
+from ppl_rl.keys import ACTION, EXPERT_ACTION, FLOW, IMAGE, SKILL_ID, STATE, SUCCESS
 from ppl_rl.modules.flow import compute_flow
 
 SKILL_GROUPS = ("all", "pretrain", "lifelong")
@@ -173,7 +173,7 @@ def collect_demos(
                     bar.set_postfix(failed=attempts - writer.n_episodes)
                     continue
                 images = td.get(IMAGE)
-                episode = td.select(STATE, ACTION, SKILL_ID, strict=False).clone()
+                episode = td.select(STATE, ACTION, EXPERT_ACTION, SKILL_ID, strict=False).clone()
                 episode.set(IMAGE, images)
                 episode.set(FLOW, flow_of_episode(images, flow_backend))
                 writer.add_episode(episode, skill_id=spec.index)

@@ -42,6 +42,7 @@ from ppl_rl.keys import (
     ACTION,
     ACTION_IS_PAD,
     EPISODE,
+    EXPERT_ACTION,
     FLOW,
     IMAGE,
     SKILL_ID,
@@ -55,6 +56,9 @@ _SRC = "src_index"  # row pointer into the step storage
 _PAD_AFTER = "pad_after"  # window step lies past the episode end
 _STAT_KEYS = (STATE, ACTION)
 PAD_ACTIONS = ("hold", "repeat")
+#: Which stored action a window's ``ACTION`` chunk holds: the executed (noisy) one, or the expert's
+#: intended one (``EXPERT_ACTION``, DART-style labels).
+ACTION_LABELS = {"executed": ACTION, "clean": EXPERT_ACTION}
 
 
 def _plain(t: torch.Tensor) -> torch.Tensor:
@@ -121,6 +125,11 @@ class DemoDataset:
         verify: check the arrays' sha256 against ``meta.json`` when opening. Defaults to True.
         pad_action: ``"hold"`` (zero motion, gripper kept; default) or ``"repeat"`` (repeat the
             last action) for action steps past the end of an episode.
+        with_flow: return ``FLOW`` (read from the memory map per batch). Defaults to True;
+            False for policies that do not read it.
+        action_label: ``"executed"`` (default; the noisy actions the expert executed) or
+            ``"clean"`` (its intended actions before the noise, DART-style; the demos must store
+            ``EXPERT_ACTION``). Statistics are computed over the chosen labels.
 
     Raises:
         DemoDatasetError: the folder is missing, incomplete, corrupted or of another format.
@@ -145,10 +154,13 @@ class DemoDataset:
         with_image: bool = False,
         verify: bool = True,
         pad_action: str = "hold",
+        with_flow: bool = True,
+        action_label: str = "executed",
     ):
         data, meta = open_demo_folder(skill_dir(root, suite, skill), verify=verify)
         self.path: Path | None = skill_dir(root, suite, skill)
-        self._setup(data, meta, n_obs_steps, horizon, text_encoder, device, seed, with_image, pad_action)
+        self._setup(data, meta, n_obs_steps, horizon, text_encoder, device, seed, with_image, pad_action,
+                    with_flow=with_flow, action_label=action_label)
 
     @classmethod
     def from_folder(cls, path: str | os.PathLike, **kwargs) -> DemoDataset:
@@ -169,11 +181,19 @@ class DemoDataset:
         return self
 
     def _setup(self, data, meta, n_obs_steps=2, horizon=16, text_encoder=None, device="cpu", seed=None,
-               with_image=False, pad_action="hold", text_embedding=None):
+               with_image=False, pad_action="hold", text_embedding=None, with_flow=True, action_label="executed"):
         if n_obs_steps < 1 or horizon < 1:
             raise ValueError(f"DemoDataset: n_obs_steps and horizon must be >= 1, got {n_obs_steps}, {horizon}")
         if pad_action not in PAD_ACTIONS:
             raise ValueError(f"DemoDataset: unknown pad_action {pad_action!r}; valid: {PAD_ACTIONS}")
+        if action_label not in ACTION_LABELS:
+            raise ValueError(f"DemoDataset: unknown action_label {action_label!r}; valid: {list(ACTION_LABELS)}")
+        label_key = ACTION_LABELS[action_label]
+        if label_key not in data.keys(True, True):
+            where = getattr(self, "path", None) or "the given data"
+            raise DemoDatasetError(f"DemoDataset: action_label={action_label!r} needs {label_key!r}, which the demos "
+                                   f"at {where} do not store (collected before it existed); collect them again")
+        self.action_label = action_label
         self.data = data
         self.meta = meta
         self.skill: str = meta.get("skill", "")
@@ -183,11 +203,12 @@ class DemoDataset:
         self.slice_len = self.n_obs_steps + self.horizon - 1
         self.device = torch.device(device)
         self.with_image = with_image
+        self.with_flow = bool(with_flow)
         self.pad_action = pad_action
         # Small columns are read into memory once: every batch touches them. Images and flow
         # stay memory-mapped and are read per batch.
         self._state = _plain(data.get(STATE))
-        self._action = _plain(data.get(ACTION))
+        self._action = _plain(data.get(label_key))
         self._skill_id = _plain(data.get(SKILL_ID))
         self._step = _plain(data.get(STEP))
         self._episode = _plain(data.get(EPISODE))
@@ -285,13 +306,15 @@ class DemoDataset:
         out = {
             STATE_HISTORY: self._state[obs_idx],
             STATE: self._state[last],
-            FLOW: self._flow[last].float(),
             ACTION: action,
             ACTION_IS_PAD: is_pad,
             SKILL_ID: self._skill_id[last],
             EPISODE: self._episode[last],
             STEP: self._step[last],
         }
+        if self.with_flow:
+            # Memory-mapped and 16 kB a window at 64 px: read only for policies that use it.
+            out[FLOW] = self._flow[last].float()
         if self.with_image:
             out[IMAGE] = self._image[obs_idx]
         if self.text_embedding is not None:
@@ -333,7 +356,7 @@ class DemoDataset:
 
 def _setup_kwargs(kwargs: dict) -> dict:
     allowed = {"n_obs_steps", "horizon", "text_encoder", "device", "seed", "with_image", "pad_action",
-               "text_embedding"}
+               "text_embedding", "with_flow", "action_label"}
     bad = set(kwargs) - allowed
     if bad:
         raise TypeError(f"unexpected keyword arguments {sorted(bad)}; valid: {sorted(allowed)}")
@@ -486,7 +509,7 @@ def make_replay_subset(dataset: DemoDataset, max_episodes: int, seed: int = 0) -
     return DemoDataset.from_tensordict(
         data, meta, n_obs_steps=dataset.n_obs_steps, horizon=dataset.horizon, device=dataset.device,
         seed=int(torch.randint(0, 2**62, (1,), generator=g)), with_image=dataset.with_image,
-        pad_action=dataset.pad_action, text_embedding=dataset.text_embedding,
+        with_flow=dataset.with_flow, action_label=dataset.action_label, pad_action=dataset.pad_action, text_embedding=dataset.text_embedding,
     )
 
 

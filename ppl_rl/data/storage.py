@@ -28,7 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage
 
 import ppl_rl
-from ppl_rl.keys import ACTION, EPISODE, FLOW, IMAGE, SKILL_ID, STATE, STEP
+from ppl_rl.keys import ACTION, EPISODE, EXPERT_ACTION, FLOW, IMAGE, SKILL_ID, STATE, STEP
 
 #: Identifies a demo folder written by this module.
 FORMAT_NAME = "ppl_rl.demos"
@@ -40,6 +40,8 @@ STORAGE_DIR = "storage"
 STEP_KEYS = (EPISODE, STEP, STATE, IMAGE, FLOW, ACTION, SKILL_ID)
 #: Keys an episode handed to :class:`DemoWriter` must carry (EPISODE and STEP are assigned).
 EPISODE_KEYS = (STATE, IMAGE, FLOW, ACTION)
+#: Keys stored when the episodes carry them (all episodes of a folder, or none).
+OPTIONAL_KEYS = (EXPERT_ACTION,)
 _FLOW_DTYPE = torch.float16
 
 
@@ -148,6 +150,7 @@ class DemoWriter:
         self._scratch = LazyMemmapStorage(self.capacity, scratch_dir=str(self._tmp / "scratch"))
         self._n_steps = 0
         self._lengths: list[int] = []
+        self._optional: tuple | None = None  # the optional keys, fixed by the first episode
         self._done = False
 
     @property
@@ -191,6 +194,16 @@ class DemoWriter:
             raise ValueError(
                 f"DemoWriter: capacity {self.capacity} exceeded ({self._n_steps} stored + {t} new steps)"
             )
+        optional = tuple(k for k in OPTIONAL_KEYS if k in episode.keys(True, True))
+        if self._optional is None:
+            self._optional = optional
+        elif optional != self._optional:
+            raise ValueError(f"DemoWriter: episode {self.n_episodes} carries optional keys {list(optional)}, "
+                             f"the earlier ones {list(self._optional)}; a folder stores them for all or none")
+        for key in optional:
+            if episode.get(key).shape != episode.get(ACTION).shape:
+                raise ValueError(f"DemoWriter: {key!r} must be shaped like {ACTION!r} "
+                                 f"{tuple(episode.get(ACTION).shape)}, got {tuple(episode.get(key).shape)}")
         row = TensorDict(
             {
                 EPISODE: torch.full((t,), self.n_episodes, dtype=torch.int64),
@@ -200,6 +213,7 @@ class DemoWriter:
                 FLOW: flow.to(_FLOW_DTYPE),
                 ACTION: episode.get(ACTION).to(torch.float32),
                 SKILL_ID: sid,
+                **{k: episode.get(k).to(torch.float32) for k in optional},
             },
             batch_size=[t],
         )

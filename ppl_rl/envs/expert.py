@@ -13,7 +13,7 @@ from ppl_rl.envs.tabletop import TabletopEnv
 
 
 class ScriptedExpert:
-    """A callable policy ``expert(td) -> td`` that writes ``keys.ACTION``.
+    """A callable policy ``expert(td) -> td`` that writes ``keys.ACTION`` and ``keys.EXPERT_ACTION``.
 
     On every new episode of ``env`` (detected through ``env.episode_index``), the expert
     re-plans: it asks the skill for a fresh list of :class:`~ppl_rl.envs.skills.Phase` objects
@@ -79,7 +79,7 @@ class ScriptedExpert:
             self._target = ph.target(self.env.sim) if ph.target is not None else self.env.sim.tcp()
 
     def act(self) -> np.ndarray:
-        """Returns the next action as a float32 ``[4]`` array."""
+        """Returns the next action as a float32 ``[4]`` array (noisy; see :attr:`clean_action`)."""
         env = self.env
         if self._planned_for != (env.seed_value, env.episode_index) or env.step_count == 0:
             self._replan()
@@ -101,6 +101,8 @@ class ScriptedExpert:
         else:
             # Plan finished: hold still with the last gripper command.
             action[3] = self._phases[-1].grip if self._phases else -1.0
+        #: The action before the exploration noise (what the expert meant to do).
+        self.clean_action = np.clip(action, -1.0, 1.0).astype(np.float32)
         if self.noise > 0:
             action[:3] += self._rng.normal(0.0, self.noise, size=3)
         self._phase_steps += 1
@@ -108,6 +110,7 @@ class ScriptedExpert:
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(keys.ACTION, torch.from_numpy(self.act()).to(self.env.device))
+        tensordict.set(keys.EXPERT_ACTION, torch.from_numpy(self.clean_action).to(self.env.device))
         return tensordict
 
 

@@ -140,6 +140,7 @@ class LifelongExperiment:
             self.datasets[skill] = DemoDataset(
                 self.demo_root, skill, n_obs_steps=self.cfg.policy.n_obs_steps, horizon=self.cfg.policy.horizon,
                 text_encoder=self.text, suite=self.cfg.env.suite, seed=self.cfg.seed * 7919 + self.skill_ids[skill],
+                with_flow=self._reads_flow, action_label=self.cfg.data.action_label,
             )
         return self.datasets[skill]
 
@@ -156,7 +157,7 @@ class LifelongExperiment:
         n = episodes or cfg.eval.episodes
         videos = min(cfg.eval.videos, n)
         # Images only where something reads them (flow, videos): rendering is most of an env step.
-        env = make_policy_env(cfg, skill, lighting=lighting, with_flow=self._needs_flow(),
+        env = make_policy_env(cfg, skill, lighting=lighting, with_flow=self._reads_flow,
                               render=bool(videos), n_envs=min(cfg.eval.n_envs, n))
         try:
             return evaluate_policy(policy, env, n, seed=cfg.eval.seed, skill=sid, progress=self.progress,
@@ -216,7 +217,7 @@ class LifelongExperiment:
 
             ds = DemoDataset(self.demo_root, skill, n_obs_steps=self.cfg.policy.n_obs_steps,
                              horizon=self.cfg.policy.horizon, text_encoder=self.text, suite=self.cfg.env.suite,
-                             seed=12345, verify=False)
+                             seed=12345, verify=False, with_flow=self._reads_flow)
             self._probes[skill] = ds.sample(8)
         sid = self.skill_ids[skill]
         policy = self.strategy.eval_policy(self.text, skill, sid, mode=mode, seed=0)
@@ -237,7 +238,7 @@ class LifelongExperiment:
         out = {}
         for skill in self.pretrain_skills + self.lifelong_skills:
             sid = self.skill_ids[skill]
-            env = make_policy_env(cfg, skill, with_flow=self._needs_flow())
+            env = make_policy_env(cfg, skill, with_flow=self._reads_flow)
             try:
                 env.set_seed(cfg.eval.seed + sid)
                 policy = s.eval_policy(self.text, skill, sid, mode="open", seed=0)
@@ -249,9 +250,11 @@ class LifelongExperiment:
             out[skill] = weights.tolist()
         return out
 
-    def _needs_flow(self) -> bool:
-        q = getattr(self.strategy, "query", None)
-        return bool(q is not None and q.uses_flow)
+    @property
+    def _reads_flow(self) -> bool:
+        from ppl_rl.lifelong.strategies import STRATEGIES
+
+        return STRATEGIES[self.cfg.method].reads_flow(self.cfg)
 
     @property
     def _learn_mode(self) -> str:

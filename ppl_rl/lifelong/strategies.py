@@ -84,6 +84,11 @@ class Strategy:
         self.modules = nn.ModuleDict({"policy": self.policy})
         self.loss_module = DiffusionLoss(self.policy, prompt_module=self.prompt_module())
 
+    @classmethod
+    def reads_flow(cls, cfg: Config) -> bool:
+        """Whether the method's policy reads optical flow (its datasets and envs then provide it)."""
+        return False
+
     # ------------------------------------------------------------------ structure
     def prompt_module(self) -> TensorDictModuleBase | None:
         """TensorDict module writing ``PROMPT`` from a batch, or ``None`` (no prompts)."""
@@ -282,8 +287,13 @@ class PPLStrategy(Strategy):
         super().__init__(cfg, state_dim, action_dim, text_dim, stats)
         self.modules.update({"query": self.query, "pool": self.pool})
 
-    def _query_type(self, cfg: Config) -> str:
-        return cfg.prompt.query if self.query_type == "text_flow" else self.query_type
+    @classmethod
+    def _query_type(cls, cfg: Config) -> str:
+        return cfg.prompt.query if cls.query_type == "text_flow" else cls.query_type
+
+    @classmethod
+    def reads_flow(cls, cfg: Config) -> bool:
+        return cls._query_type(cfg) == "text_flow"
 
     def prompt_module(self) -> TensorDictModuleBase | None:
         return _PoolPrompt(self)

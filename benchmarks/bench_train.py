@@ -1,0 +1,117 @@
+"""One training step split into its parts, on real demonstration windows.
+
+Prints, per method (plain diffusion transformer and PPL by default), the median time of each part
+of a training step of the stage loop (``ppl_rl.lifelong.loop``) at ``--batch``:
+
+  data      ``DemoDataset.sample`` (TorchRL replay buffer: slice sampler + gather transform)
+  forward   the diffusion loss (text, prompt query and pool for PPL, transformer)
+  backward  ``loss.backward()``
+  optimizer gradient clipping + AdamW step + LR schedule
+  ema       the EMA update of the weights
+
+and samples/s of the whole step. ``--flow always`` makes every method read the optical flow of
+its windows (what the dataset did before it skipped the flow for methods that do not read it), so
+the two settings side by side show what that costs.
+
+Demonstrations: ``--demos <root>`` (a demo root with ``tabletop/<skill>`` folders), else a few are
+collected into a temporary folder first (about a minute).
+
+Usage::
+
+    python benchmarks/bench_train.py [--batch 64] [--repeats 30] [--methods multitask,ppl] [--flow both|auto|always]
+        [--demos runs/demos/<tag> --skill grasp_cube]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch
+
+from ppl_rl.builders import make_optimizer, make_text_encoder
+from ppl_rl.config import load_config
+from ppl_rl.data.dataset import DemoDataset, compute_stats
+from ppl_rl.lifelong.strategies import make_strategy
+from ppl_rl.modules.actor import EMA
+
+def _demos(root: str | None, skill: str) -> Path:
+    if root:
+        return Path(root)
+    from ppl_rl.data.collect import collect_demos
+
+    out = Path(tempfile.mkdtemp(prefix="bench_train_demos_"))
+    collect_demos(suite="tabletop", skills=[skill], episodes=10, image_size=64, seed=0, out=out, progress=False)
+    return out
+
+
+def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: str) -> dict[str, float]:
+    cfg = load_config([f"method={method}", f"train.batch_size={batch}"])
+    torch.manual_seed(0)
+    text = make_text_encoder(cfg)
+    probe = DemoDataset(root, skill, text_encoder=text, seed=0)
+    strategy = make_strategy(cfg, probe.state_dim, probe.action_dim, text.embed_dim, compute_stats([probe]))
+    with_flow = flow == "always" or bool(getattr(getattr(strategy, "query", None), "uses_flow", False))
+    ds = DemoDataset(root, skill, text_encoder=text, seed=0, with_flow=with_flow)
+    groups = strategy.setup_pretrain()
+    optimizer, scheduler = make_optimizer(groups, cfg, total_steps=10_000)
+    ema = EMA(strategy.modules, decay=cfg.policy.ema_decay)
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    parts: dict[str, list[float]] = {k: [] for k in ("data", "forward", "backward", "optimizer", "ema")}
+    strategy.modules.train()
+    for i in range(repeats + 3):
+        t = [time.perf_counter()]
+        b = ds.sample(batch)
+        t.append(time.perf_counter())
+        out = strategy.loss(b)
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        t.append(time.perf_counter())
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        t.append(time.perf_counter())
+        torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        t.append(time.perf_counter())
+        ema.update()
+        t.append(time.perf_counter())
+        if i >= 3:  # warm-up steps are not counted
+            for k, a, z in zip(parts, t[:-1], t[1:]):
+                parts[k].append(z - a)
+    med = {k: statistics.median(v) * 1e3 for k, v in parts.items()}
+    med["step"] = sum(med.values())
+    med["samples/s"] = batch / (med["step"] / 1e3)
+    med["flow read"] = float(with_flow)
+    return med
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--methods", default="multitask,ppl")
+    parser.add_argument("--flow", choices=("auto", "always", "both"), default="both")
+    parser.add_argument("--demos", default=None)
+    parser.add_argument("--skill", default="grasp_cube")
+    args = parser.parse_args()
+    root = _demos(args.demos, args.skill)
+    flows = ("always", "auto") if args.flow == "both" else (args.flow,)
+    print(f"batch {args.batch}, {torch.get_num_threads()} threads, median over {args.repeats} steps (ms)")
+    print(f"{'method':>10} {'flow':>7} {'data':>7} {'forward':>8} {'backward':>9} {'optim':>7} {'ema':>6} "
+          f"{'step':>7} {'samples/s':>10}")
+    for method in args.methods.split(","):
+        for flow in flows:
+            m = _bench(method, root, args.skill, args.batch, args.repeats, flow)
+            print(f"{method:>10} {('read' if m['flow read'] else 'skipped'):>7} {m['data']:7.2f} {m['forward']:8.2f} "
+                  f"{m['backward']:9.2f} {m['optimizer']:7.2f} {m['ema']:6.2f} {m['step']:7.2f} "
+                  f"{m['samples/s']:10.0f}")
+
+
+if __name__ == "__main__":
+    main()
