@@ -251,7 +251,8 @@ def check_int(key: str, value: Any, lo: int, hi: int | None = None, hi_name: str
         hi: the largest valid value (``None``: no bound).
         hi_name: how to name ``hi`` in the message (``"eval.episodes=2"``; default: the number).
     """
-    ok = isinstance(value, int) and not isinstance(value, bool) and value >= lo and (hi is None or value <= hi)
+    ok = isinstance(value, int) and not isinstance(value, bool)
+    ok = ok and value >= lo and (hi is None or value <= hi)
     if not ok:
         bound = f">= {lo}" if hi is None else f"in [{lo}, {hi_name or hi}]"
         raise config_error(key, value, f"must be an integer {bound}")
@@ -309,9 +310,11 @@ def _check_device(device: str) -> None:
         raise config_error("device", device, f"not a device; {valid}") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise config_error("device", device, "CUDA is not available (CPU-only torch or no GPU); use device=cpu")
+            raise config_error("device", device,
+                               "CUDA is not available (CPU-only torch or no GPU); use device=cpu")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise config_error("device", device, f"this machine has {torch.cuda.device_count()} CUDA device(s)")
+            n = torch.cuda.device_count()
+            raise config_error("device", device, f"this machine has {n} CUDA device(s)")
     elif dev.type == "mps":
         if not torch.backends.mps.is_available():
             raise config_error("device", device, "MPS is not available on this machine; use device=cpu")
@@ -373,7 +376,8 @@ def validate_config(cfg: Config) -> None:
         # Name the list the user gave (the other may be the suite's split).
         if d.lifelong_skills:
             raise config_error("data.lifelong_skills", life, f"skills {overlap} are also pre-training skills")
-        raise config_error("data.pretrain_skills", pre, f"skills {overlap} are also lifelong skills of the suite")
+        raise config_error("data.pretrain_skills", pre,
+                           f"skills {overlap} are also lifelong skills of the suite")
 
     # --- policy
     p = cfg.policy

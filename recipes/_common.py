@@ -15,25 +15,40 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 RUN_FLAGS = {"overwrite": False, "resume": True, "quiet": False}
 
 
-def parse_args(argv: list[str] | None = None):
-    """Splits ``argv`` into (config, run flags)."""
-    from ppl_rl.config import load_config
+def parse_args(argv: list[str] | None = None, text_encoder: bool = True):
+    """Splits ``argv`` into (config, run flags), refusing bad input before anything is created.
+
+    The configuration is validated (:func:`~ppl_rl.config.load_config`) and checked against this
+    machine (:func:`~ppl_rl.preflight.preflight`: paths, the text encoder) here, so that a
+    mistake is reported by :func:`~ppl_rl.cli.run_cli` as one line before a run folder exists.
+
+    Args:
+        argv: the arguments (``None``: ``sys.argv[1:]``).
+        text_encoder: also check that the text encoder loads (a caller that checked it already
+            for the same settings skips the second load).
+
+    Raises:
+        ConfigError: a bad override, run flag or path, or an encoder that cannot be loaded.
+    """
+    from ppl_rl.cli import user_errors
+    from ppl_rl.config import config_error, load_config
+    from ppl_rl.preflight import preflight
 
     argv = list(sys.argv[1:] if argv is None else argv)
     flags = dict(RUN_FLAGS)
     rest = []
-    for item in argv:
-        key, _, value = item.partition("=")
-        if key in flags:
-            if value.lower() not in ("true", "false", "1", "0"):
-                raise SystemExit(f"{key} takes true or false, got {value!r}")
-            flags[key] = value.lower() in ("true", "1")
-        else:
-            rest.append(item)
-    try:
+    with user_errors():
+        for item in argv:
+            key, _, value = item.partition("=")
+            if key in flags:
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise config_error(key, value, "takes true or false")
+                flags[key] = value.lower() in ("true", "1")
+            else:
+                rest.append(item)
         cfg = load_config(rest)
-    except ValueError as err:
-        raise SystemExit(f"error: {err}") from None
+        # Before logging is configured, so that the encoder's load is logged once: by the run.
+        preflight(cfg, text_encoder=text_encoder)
     logging.basicConfig(level=logging.WARNING if flags["quiet"] else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     return cfg, flags

@@ -45,11 +45,52 @@ class CollectConfig:
     threads: int = 1
 
 
+def validate(cfg: CollectConfig, skills: str | list[str]) -> None:
+    """Refuses a bad setting before any demo is collected (one :class:`ConfigError` line).
+
+    Args:
+        cfg: the merged settings.
+        skills: the skill selection (a name group or a list).
+
+    Raises:
+        ConfigError: the first invalid setting, or an existing demo folder without ``overwrite``.
+    """
+    from ppl_rl.config import check_choice, check_float, check_int, config_error
+    from ppl_rl.data.collect import resolve_skills
+    from ppl_rl.data.storage import check_target, skill_dir
+    from ppl_rl.envs import get_suite, list_suites, valid_lighting
+    from ppl_rl.modules.flow import FLOW_BACKENDS
+    from ppl_rl.preflight import check_folder
+
+    check_choice("suite", cfg.suite, list_suites())
+    check_int("episodes", cfg.episodes, 1)
+    check_int("image_size", cfg.image_size, 8)
+    check_int("seed", cfg.seed, 0)
+    check_choice("lighting", cfg.lighting, valid_lighting())
+    check_choice("flow_backend", cfg.flow_backend, FLOW_BACKENDS, what="flow backend")
+    check_float("max_attempts_factor", cfg.max_attempts_factor, 1.0)
+    check_int("threads", cfg.threads, 1)
+    try:
+        names = resolve_skills(get_suite(cfg.suite), skills)
+    except ValueError as err:  # its message lists the valid names
+        raise config_error("skills", skills, err.args[0]) from None
+    check_folder("out", cfg.out)
+    for name in names:
+        try:
+            check_target(skill_dir(cfg.out, cfg.suite, name), cfg.overwrite)
+        except FileExistsError as err:
+            raise config_error("out", cfg.out, err.args[0]) from None
+
+
 def main(argv: list[str] | None = None) -> dict:
-    cli = OmegaConf.from_cli(argv) if argv is not None else OmegaConf.from_cli()
-    cfg = OmegaConf.merge(OmegaConf.structured(CollectConfig), cli)
-    torch.set_num_threads(cfg.threads)
+    from ppl_rl.cli import user_errors
+
+    with user_errors():  # an unknown key or a value of the wrong type
+        cli = OmegaConf.from_cli(argv) if argv is not None else OmegaConf.from_cli()
+        cfg = OmegaConf.merge(OmegaConf.structured(CollectConfig), cli)
     skills = cfg.skills if isinstance(cfg.skills, str) else list(cfg.skills)
+    validate(cfg, skills)
+    torch.set_num_threads(cfg.threads)
     summaries = collect_demos(
         suite=cfg.suite,
         skills=skills,
@@ -72,4 +113,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from ppl_rl.cli import run_cli
+
+    run_cli(main)

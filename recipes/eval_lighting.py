@@ -17,6 +17,7 @@ Writes ``<run_dir>/lighting.json`` (or ``out=<name>``; refusing to replace an ex
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import _common  # first: sets MUJOCO_GL before mujoco is imported
 
@@ -26,14 +27,29 @@ DEFAULT_LIGHTINGS = ["warm", "cold", "dark", "warm->cold", "warm->cold->dark"]
 def main(argv: list[str] | None = None) -> dict:
     from omegaconf import OmegaConf
 
-    from ppl_rl.lifelong.loop import LifelongExperiment
-    from ppl_rl.rundir import atomic_write_json
+    from ppl_rl.cli import user_errors
+    from ppl_rl.config import check_int, config_error
+    from ppl_rl.envs import valid_lighting
+    from ppl_rl.lifelong.loop import LifelongExperiment, default_run_dir
+    from ppl_rl.rundir import CONFIG_FILE, atomic_write_json
 
     argv = list(sys.argv[1:] if argv is None else argv)
     own = {"lightings", "episodes", "overwrite_lighting", "upto_stage", "skills", "modes", "out"}
-    extra = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in own])
+    with user_errors():
+        extra = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in own])
     cfg, flags = _common.parse_args([a for a in argv if a.split("=", 1)[0] not in own])
     lightings = list(extra.get("lightings", DEFAULT_LIGHTINGS))
+    # Checked before the experiment is opened: opening a missing run folder would create it, and a
+    # bad lighting would only be found after the policy was restored.
+    bad = [light for light in lightings if light not in valid_lighting()]
+    if bad:
+        raise config_error("lightings", lightings,
+                           f"unknown lighting {bad[0]!r}; valid: {', '.join(valid_lighting())}")
+    if extra.get("episodes", None) is not None:
+        check_int("episodes", extra.episodes, 1)
+    path = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
+    if not (path / CONFIG_FILE).exists():
+        raise config_error("run_dir", path, f"no run there (missing {CONFIG_FILE})")
     exp = LifelongExperiment(cfg, resume=True, progress=not flags["quiet"])
     target = exp.path / str(extra.get("out", "lighting.json"))
     if target.exists() and not extra.get("overwrite_lighting", False):
@@ -63,4 +79,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from ppl_rl.cli import run_cli
+
+    run_cli(main)

@@ -27,4 +27,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from ppl_rl.cli import run_cli
+
+    run_cli(main)

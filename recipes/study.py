@@ -27,18 +27,33 @@ import _common  # first: sets MUJOCO_GL before mujoco is imported
 def main(argv: list[str] | None = None) -> Path:
     from omegaconf import OmegaConf
 
+    from ppl_rl.cli import user_errors
+    from ppl_rl.config import config_error
     from ppl_rl.lifelong.loop import LifelongExperiment
     from ppl_rl.study import write_study_report
 
     argv = list(sys.argv[1:] if argv is None else argv)
     study_keys = {"methods", "seeds", "out", "tag", "pretrain_dirs", "share_pretraining"}
-    study = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in study_keys])
     rest = [a for a in argv if a.split("=", 1)[0] not in study_keys]
-    methods = list(study.get("methods", ["multitask", "moe", "sequential", "er", "lora", "ppl"]))
-    seeds = [int(s) for s in study.get("seeds", [0])]
+    with user_errors():
+        study = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in study_keys])
+        methods = list(study.get("methods", ["multitask", "moe", "sequential", "er", "lora", "ppl"]))
+        try:
+            seeds = [int(s) for s in study.get("seeds", [0])]
+        except (TypeError, ValueError):
+            raise config_error("seeds", study.get("seeds"),
+                               "must be a list of integers, written [0,1,2]") from None
     out = Path(study.get("out", "runs/study"))
     share = bool(study.get("share_pretraining", True))
     search = [out, *[Path(d) for d in study.get("pretrain_dirs", [])]]
+    # Every run's configuration and paths are checked before the first run starts: a typo in the
+    # last method must not surface hours later. pretrain_from is left out here: it names runs of
+    # this study that do not exist yet; the loop below checks it again with the real value. The
+    # text encoder depends on settings common to all runs, so it is loaded once.
+    for i, (method, seed) in enumerate((m, s) for m in methods for s in seeds):
+        run_dir = out / f"{method}_seed{seed}"
+        _common.parse_args([*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}"],
+                           text_encoder=(i == 0))
     runs = []
     for method in methods:
         for seed in seeds:
@@ -47,7 +62,8 @@ def main(argv: list[str] | None = None) -> Path:
             source = _pretraining_source(run_dir, method, seed, search) if share else None
             if source is not None:
                 extra.append(f"pretrain_from={source}")
-            cfg, flags = _common.parse_args([*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}", *extra])
+            cfg, flags = _common.parse_args([*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}",
+                                             *extra], text_encoder=False)
             exp = LifelongExperiment(cfg, resume=flags["resume"], overwrite=flags["overwrite"],
                                      progress=not flags["quiet"])
             runs.append(exp.run_all())
@@ -81,4 +97,6 @@ def _pretraining_source(run_dir: Path, method: str, seed: int, search: list[Path
 
 
 if __name__ == "__main__":
-    main()
+    from ppl_rl.cli import run_cli
+
+    run_cli(main)

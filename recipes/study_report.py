@@ -52,4 +52,6 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    from ppl_rl.cli import run_cli
+
+    run_cli(main)

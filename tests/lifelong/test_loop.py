@@ -194,9 +194,11 @@ def test_unknown_names_list_the_valid_ones(workdir):
         load_config(["method=nope"])
     with pytest.raises(ValueError, match="valid: smoke"):
         load_config(["profile=huge"])
-    cfg = load_config([*SMOKE, "data.lifelong_skills=[grasp_bananas]", f"run_dir={workdir / 'bad'}"])
+    # Refused by load_config itself now (validate_config), before any experiment exists.
     with pytest.raises((KeyError, ValueError), match="grasp_banana"):
+        cfg = load_config([*SMOKE, "data.lifelong_skills=[grasp_bananas]", f"run_dir={workdir / 'bad'}"])
         LifelongExperiment(cfg, progress=False)
+    assert not (workdir / "bad").exists()
 
 
 def _check_digests(results: dict, mode: str, expect_equal: bool) -> None:
