@@ -337,6 +337,7 @@ def validate_config(cfg: Config) -> None:
     Example:
         >>> validate_config(load_config(["profile=smoke"]))
     """
+    from ppl_rl.data.dataset import ACTION_LABELS
     from ppl_rl.envs import get_suite, list_suites, valid_lighting
     from ppl_rl.loggers import _WANDB_MODES
     from ppl_rl.modules.flow import FLOW_BACKENDS
@@ -365,6 +366,7 @@ def validate_config(cfg: Config) -> None:
     check_int("data.lifelong_episodes", d.lifelong_episodes, 1)
     check_int("data.seed", d.seed, 0)
     check_choice("data.flow_backend", d.flow_backend, FLOW_BACKENDS, what="flow backend")
+    check_choice("data.action_label", d.action_label, list(ACTION_LABELS), what="action label")
     suite = get_suite(e.suite)
     check_skills("data.pretrain_skills", suite, list(d.pretrain_skills))
     check_skills("data.lifelong_skills", suite, list(d.lifelong_skills))

@@ -147,6 +147,7 @@ def test_eval_lighting_refuses_a_missing_run_without_creating_it(tmp_path, monke
     (["env.lighting=pink"], "env.lighting=pink: unknown lighting; valid: warm, cold, dark, warm->cold, "
                             "warm->cold->dark"),
     (["data.flow_backend=sift"], "data.flow_backend=sift: unknown flow backend; valid: dis, farneback, raft"),
+    (["data.action_label=noisy"], "data.action_label=noisy: unknown action label; valid: executed, clean"),
     (["text_encoder=bert"], "text_encoder=bert: unknown text encoder; valid: auto, clip, minilm, tiny-clip"),
     (["data.lifelong_skills=[grasp_cube]"], "data.lifelong_skills=[grasp_cube]: skills ['grasp_cube'] are "
                                             "also pre-training skills"),
