@@ -19,6 +19,7 @@ collected into a temporary folder first (about a minute).
 Usage::
 
     python benchmarks/bench_train.py [--batch 64] [--repeats 30] [--methods multitask,ppl] [--flow both|auto|always]
+        [--optim for-loop,fused]
         [--demos runs/demos/<tag> --skill grasp_cube]
 """
 
@@ -35,7 +36,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 
-from ppl_rl.builders import make_optimizer, make_text_encoder
+from ppl_rl.builders import OPTIMIZER_IMPLS, make_optimizer, make_text_encoder
 from ppl_rl.config import load_config
 from ppl_rl.data.dataset import DemoDataset, compute_stats
 from ppl_rl.lifelong.strategies import make_strategy
@@ -51,7 +52,7 @@ def _demos(root: str | None, skill: str) -> Path:
     return out
 
 
-def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: str) -> dict[str, float]:
+def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: str, impl: str) -> dict[str, float]:
     cfg = load_config([f"method={method}", f"train.batch_size={batch}"])
     torch.manual_seed(0)
     text = make_text_encoder(cfg)
@@ -60,7 +61,7 @@ def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: 
     with_flow = flow == "always" or bool(getattr(getattr(strategy, "query", None), "uses_flow", False))
     ds = DemoDataset(root, skill, text_encoder=text, seed=0, with_flow=with_flow)
     groups = strategy.setup_pretrain()
-    optimizer, scheduler = make_optimizer(groups, cfg, total_steps=10_000)
+    optimizer, scheduler = make_optimizer(groups, cfg, total_steps=10_000, impl=impl)
     ema = EMA(strategy.modules, decay=cfg.policy.ema_decay)
     params = [p for g in optimizer.param_groups for p in g["params"]]
     parts: dict[str, list[float]] = {k: [] for k in ("data", "forward", "backward", "optimizer", "ema")}
@@ -99,16 +100,17 @@ def main() -> None:
     parser.add_argument("--flow", choices=("auto", "always", "both"), default="both")
     parser.add_argument("--demos", default=None)
     parser.add_argument("--skill", default="grasp_cube")
+    parser.add_argument("--optim", default="for-loop,fused", help=f"AdamW implementations: {list(OPTIMIZER_IMPLS)}")
     args = parser.parse_args()
     root = _demos(args.demos, args.skill)
     flows = ("always", "auto") if args.flow == "both" else (args.flow,)
     print(f"batch {args.batch}, {torch.get_num_threads()} threads, median over {args.repeats} steps (ms)")
-    print(f"{'method':>10} {'flow':>7} {'data':>7} {'forward':>8} {'backward':>9} {'optim':>7} {'ema':>6} "
+    print(f"{'method':>10} {'flow':>7} {'AdamW':>8} {'data':>7} {'forward':>8} {'backward':>9} {'optim':>7} {'ema':>6} "
           f"{'step':>7} {'samples/s':>10}")
     for method in args.methods.split(","):
-        for flow in flows:
-            m = _bench(method, root, args.skill, args.batch, args.repeats, flow)
-            print(f"{method:>10} {('read' if m['flow read'] else 'skipped'):>7} {m['data']:7.2f} {m['forward']:8.2f} "
+        for flow, impl in [(f, i) for f in flows for i in args.optim.split(",")]:
+            m = _bench(method, root, args.skill, args.batch, args.repeats, flow, impl)
+            print(f"{method:>10} {('read' if m['flow read'] else 'skipped'):>7} {impl:>8} {m['data']:7.2f} {m['forward']:8.2f} "
                   f"{m['backward']:9.2f} {m['optimizer']:7.2f} {m['ema']:6.2f} {m['step']:7.2f} "
                   f"{m['samples/s']:10.0f}")
 

@@ -69,14 +69,29 @@ def demo_root(cfg: Config, run_dir: Path) -> Path:
     return run_dir.parent / "demos" / tag.replace("->", "-")
 
 
-def make_optimizer(groups: Sequence[dict[str, Any]], cfg: Config, total_steps: int):
-    """AdamW over the strategy's parameter groups and a warm-up + cosine schedule (diffusers')."""
+#: AdamW implementations (``torch.optim.AdamW``'s ``fused``/``foreach`` switches).
+OPTIMIZER_IMPLS = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for-loop": {"foreach": False}}
+
+
+def make_optimizer(groups: Sequence[dict[str, Any]], cfg: Config, total_steps: int, impl: str = "fused"):
+    """AdamW over the strategy's parameter groups and a warm-up + cosine schedule (diffusers').
+
+    Args:
+        groups: the strategy's parameter groups.
+        cfg: the experiment configuration (weight decay, warm-up).
+        total_steps: length of the schedule.
+        impl: AdamW implementation, a key of :data:`OPTIMIZER_IMPLS`. ``fused`` (one kernel for
+            all parameters) by measurement: ``python benchmarks/bench_train.py`` prints the
+            optimizer time of each.
+    """
     from diffusers.optimization import get_cosine_schedule_with_warmup
 
+    if impl not in OPTIMIZER_IMPLS:
+        raise ValueError(f"unknown optimizer impl {impl!r}; valid: {list(OPTIMIZER_IMPLS)}")
     groups = [g for g in groups if g["params"]]
     if not groups:
         raise ValueError("nothing to train: the strategy returned no trainable parameter")
-    optimizer = torch.optim.AdamW(groups, weight_decay=cfg.train.weight_decay)
+    optimizer = torch.optim.AdamW(groups, weight_decay=cfg.train.weight_decay, **OPTIMIZER_IMPLS[impl])
     warmup = min(cfg.train.warmup_steps, max(total_steps // 10, 0))
     scheduler = get_cosine_schedule_with_warmup(optimizer, warmup, max(total_steps, 1))
     return optimizer, scheduler

@@ -1,18 +1,29 @@
 #!/usr/bin/env bash
-# Learning-curve probes behind docs/learning/curves.png (one skill learned from a near-blank backbone:
-# 200 pre-training steps on push_pot_handle, then place_cube_on_plate with 50 demos, 4 FWT
-# checkpoints of 50 episodes each). Run one at a time on a quiet machine; then
+# Learning-curve probes behind docs/learning/curves.png: one skill learned from a near-blank
+# backbone (200 pre-training steps on push_pot_handle), place_cube_on_plate with 50 demos, 4 FWT
+# checkpoints of 50 episodes each. Run one at a time on a quiet machine:
+#   bash docs/learning/run_probes.sh [name ...]      (no name: all of them, in this order)
 #   python docs/learning/plot.py runs/learning
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 py=${PY:-.venv/bin/python}
 common=(method=sequential "data.pretrain_skills=[push_pot_handle]" "data.lifelong_skills=[place_cube_on_plate]"
         train.pretrain_steps=200 eval.episodes=50 eval.checkpoints_per_stage=4 "prompt.modes=[open]")
-run() { name=$1; shift; MUJOCO_GL=egl $py recipes/ppl_continual.py "${common[@]}" run_dir=runs/learning/$name "$@"; }
-only=${1:-all}
-[[ $only == all || $only == sample ]]    && run sample_lr1e-3_b64 policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000
-[[ $only == all || $only == epsilon ]]   && run epsilon_lr1e-3_b64 policy.prediction_type=epsilon train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000
-[[ $only == all || $only == lr ]]        && run sample_lr3e-4_b64 policy.prediction_type=sample train.lr_lifelong=3e-4 train.batch_size=64 train.lifelong_steps=4000
-[[ $only == all || $only == b32 ]]       && run sample_lr1e-3_b32 policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=32 train.lifelong_steps=8000
-[[ $only == all || $only == b128 ]]      && run sample_lr1e-3_b128 policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=128 train.lifelong_steps=2000
-exit 0
+declare -A probe=(
+  [sample_lr1e-3_b64]="policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000"
+  [epsilon_lr1e-3_b64]="policy.prediction_type=epsilon train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000"
+  [sample_lr1e-3_b64_clean]="policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000 data.action_label=clean data.root=runs/learning/demos_clean"
+  [sample_lr3e-3_b64]="policy.prediction_type=sample train.lr_lifelong=3e-3 train.batch_size=64 train.lifelong_steps=4000"
+  [sample_lr3e-4_b64]="policy.prediction_type=sample train.lr_lifelong=3e-4 train.batch_size=64 train.lifelong_steps=4000"
+  [sample_lr1e-3_b64_exec4]="policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000 policy.n_action_steps=4"
+  [sample_lr1e-3_b128]="policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=128 train.lifelong_steps=2000"
+  [sample_lr1e-3_b32]="policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=32 train.lifelong_steps=8000"
+)
+order=(sample_lr1e-3_b64 epsilon_lr1e-3_b64 sample_lr1e-3_b64_clean sample_lr3e-3_b64 sample_lr3e-4_b64
+       sample_lr1e-3_b64_exec4 sample_lr1e-3_b128 sample_lr1e-3_b32)
+names=("$@"); [ ${#names[@]} -eq 0 ] && names=("${order[@]}")
+for name in "${names[@]}"; do
+  [ -n "${probe[$name]:-}" ] || { echo "unknown probe $name; valid: ${order[*]}" >&2; exit 2; }
+  # shellcheck disable=SC2086
+  MUJOCO_GL=egl $py recipes/ppl_continual.py "${common[@]}" run_dir=runs/learning/$name ${probe[$name]}
+done

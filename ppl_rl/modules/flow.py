@@ -14,7 +14,10 @@ The RAFT backend (:class:`RaftFlow`) needs the optional ``torchvision`` dependen
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
+import os
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -35,16 +38,27 @@ FLOW_BACKENDS = ("dis", "farneback", "raft")
 _STATELESS_BACKENDS = ("dis", "farneback")
 
 # DIS objects are cheap to build (about 15 us) but keep internal buffers; one per process is enough.
-_DIS_CACHE: dict[int, cv2.DISOpticalFlow] = {}
+_DIS_CACHE = threading.local()
+#: Frame pairs from which a batch is split over threads (OpenCV releases the GIL in ``calc``).
+_PARALLEL_PAIRS = 8
+_POOL: concurrent.futures.ThreadPoolExecutor | None = None
 
 
 def _dis() -> cv2.DISOpticalFlow:
     # The ultrafast preset recovers a 3 px shift on a 64x64 textured square to 1e-3 px at about
     # 1600 pairs/s on one core; the "medium" preset was less accurate at this resolution.
-    key = 0
-    if key not in _DIS_CACHE:
-        _DIS_CACHE[key] = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
-    return _DIS_CACHE[key]
+    # One instance per thread: a DIS object holds its working buffers.
+    if not hasattr(_DIS_CACHE, "dis"):
+        _DIS_CACHE.dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+    return _DIS_CACHE.dis
+
+
+def _pool() -> concurrent.futures.ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 4)),
+                                                      thread_name_prefix="ppl_rl_flow")
+    return _POOL
 
 
 def _to_gray(frames: np.ndarray) -> np.ndarray:
@@ -102,14 +116,24 @@ def compute_flow(prev: torch.Tensor, cur: torch.Tensor, backend: str = "dis") ->
     p = _to_gray(prev.reshape(-1, 3, h, w).cpu().numpy())
     c = _to_gray(cur.reshape(-1, 3, h, w).cpu().numpy())
     out = np.empty((p.shape[0], 2, h, w), dtype=np.float32)
-    dis = _dis() if backend == "dis" else None
-    for i in range(p.shape[0]):
-        g0, g1 = p[i], c[i]
-        if dis is not None:
-            f = dis.calc(g0, g1, None)
-        else:
-            f = cv2.calcOpticalFlowFarneback(g0, g1, None, 0.5, 3, 9, 3, 5, 1.1, 0)
-        out[i] = f.transpose(2, 0, 1)
+
+    def pairs(rows: range) -> None:
+        dis = _dis() if backend == "dis" else None
+        for i in rows:
+            if dis is not None:
+                f = dis.calc(p[i], c[i], None)
+            else:
+                f = cv2.calcOpticalFlowFarneback(p[i], c[i], None, 0.5, 3, 9, 3, 5, 1.1, 0)
+            out[i] = f.transpose(2, 0, 1)
+
+    n = p.shape[0]
+    workers = _pool()._max_workers if n >= _PARALLEL_PAIRS else 1
+    if workers > 1:
+        # Each pair is computed alone, so the split changes no result (batched evaluation).
+        bounds = np.linspace(0, n, workers + 1).astype(int)
+        list(_pool().map(pairs, [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]))
+    else:
+        pairs(range(n))
     return torch.from_numpy(out).reshape(*lead, 2, h, w).to(prev.device)
 
 

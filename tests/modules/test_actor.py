@@ -139,9 +139,9 @@ class _CountingPolicy:
         self.calls = []
         self.inner = policy.predict_chunk
 
-        def predict(obs, prompt=None, generator=None):
+        def predict(obs, prompt=None, generator=None, noise=None):
             self.calls.append((obs.batch_size[0], None if prompt is None else prompt.shape))
-            return self.inner(obs, prompt, generator)
+            return self.inner(obs, prompt, generator, noise)
 
         policy.predict_chunk = predict
 
@@ -149,7 +149,7 @@ class _CountingPolicy:
 def test_actor_queue_executes_n_action_steps_then_replans():
     policy = _policy()
     counter = _CountingPolicy(policy)
-    actor = DiffusionActor(policy, seed=0)
+    actor = DiffusionActor(policy, seed=0, min_plan_rows=1)
     assert actor.out_keys == [ACTION_CHUNK, ACTION]
     td = TensorDict({STATE_HISTORY: torch.randn(2, S), TEXT_EMBEDDING: torch.randn(DT)}, [])  # unbatched
     actions, chunks = [], []
@@ -167,7 +167,7 @@ def test_actor_queue_executes_n_action_steps_then_replans():
 def test_actor_is_init_resets_only_flagged_elements_and_batch_change_resets():
     policy = _policy()
     counter = _CountingPolicy(policy)
-    actor = DiffusionActor(policy, n_action_steps=4, seed=0)
+    actor = DiffusionActor(policy, n_action_steps=4, seed=0, min_plan_rows=1)
     td = _obs(3)
     td["is_init"] = torch.tensor([[True], [True], [True]])
     actor(td.clone())
@@ -200,7 +200,7 @@ def test_actor_prompt_module_runs_once_per_chunk():
             td[PROMPT] = td[TEXT_EMBEDDING][:, None, None, :].expand(-1, 2, 8, -1).repeat(1, 1, 1, 2)
             return td
 
-    actor = DiffusionActor(policy, prompt_module=FakePromptModule(), seed=0)
+    actor = DiffusionActor(policy, prompt_module=FakePromptModule(), seed=0, min_plan_rows=1)
     td = _obs(2)
     for _ in range(8):
         actor(td.clone())
@@ -321,3 +321,30 @@ def test_actor_in_a_torchrl_rollout_replans_on_reset():
     assert len(counter.calls) == 5
     assert torch.equal(rollout[ACTION][10], rollout[ACTION_CHUNK][10, 0])
     assert torch.equal(rollout[ACTION][9], rollout[ACTION_CHUNK][9, 1])
+
+
+def test_a_chunk_planned_alone_equals_it_planned_beside_others():
+    # Why planning pads to min_plan_rows: without it, a 1-row GEMM takes another MKL path.
+    policy = _policy(embed_dim=64, n_heads=4)
+    obs = _obs(20)
+    seeds = list(range(100, 120))
+    alone = DiffusionActor(policy)
+    alone.set_episode_seeds(seeds[3:4])
+    together = DiffusionActor(policy)
+    together.set_episode_seeds(seeds)
+    one = alone(obs[3:4].clone())[ACTION_CHUNK][0]
+    many = together(obs.clone())[ACTION_CHUNK][3]
+    assert torch.equal(one, many)
+
+
+def test_padding_rows_are_dropped():
+    policy = _policy()
+    counter = _CountingPolicy(policy)
+    actor = DiffusionActor(policy, seed=0)  # min_plan_rows=16
+    obs = _obs(3)
+    out = actor(obs.clone())
+    assert counter.calls[-1][0] == 16 and out[ACTION_CHUNK].shape == (3, 16, A)
+    # The padding copies row 0; rows 1 and 2 are the real ones, not copies.
+    assert not torch.equal(out[ACTION_CHUNK][1], out[ACTION_CHUNK][0])
+    with pytest.raises(ValueError, match="min_plan_rows"):
+        DiffusionActor(policy, min_plan_rows=0)

@@ -269,3 +269,14 @@ def test_transform_pickles_for_worker_processes():
     frames = torch.stack([square_frame(4 + i, 8) for i in range(2)])
     flow = t(TensorDict({IMAGE: frames}, batch_size=[2]))[FLOW]
     assert abs(inner_mean(flow[1])[0].item() - 1.0) < 0.3
+
+
+def test_batch_split_over_threads_changes_nothing(monkeypatch):
+    import ppl_rl.modules.flow as flow_mod
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.randint(0, 255, (12, 3, 32, 32), dtype=torch.uint8, generator=g)
+    b = torch.roll(a, 2, dims=-1)
+    threaded = flow_mod.compute_flow(a, b)  # 12 pairs >= _PARALLEL_PAIRS: split over threads
+    one_by_one = torch.stack([flow_mod.compute_flow(a[i], b[i]) for i in range(12)])
+    assert torch.equal(threaded, one_by_one)
