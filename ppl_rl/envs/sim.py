@@ -25,6 +25,30 @@ MAX_LEAD = 0.03
 STATE_DIM = 4 + 5 * len(scene.OBJECTS) + 2
 
 
+def state_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """The range of every state dimension in this scene, float32 ``[STATE_DIM]`` each.
+
+    Positions lie in the gripper's workspace (objects rest on or above the table, from
+    ``scene.WORKSPACE_LOW`` z down to 0), the width in ``[0, 2 FINGER_MAX]``, yaw sin/cos in
+    ``[-1, 1]``, the drawer and the button within their joint ranges. Policies normalise the state
+    with these bounds rather than with one data set's range: a dimension that does not vary in the
+    pre-training demos (the banana's height, the button) would otherwise be mapped to a constant
+    and stay invisible to every later skill.
+    """
+    lo = np.empty(STATE_DIM, dtype=np.float32)
+    hi = np.empty(STATE_DIM, dtype=np.float32)
+    ws_lo, ws_hi = np.array(scene.WORKSPACE_LOW), np.array(scene.WORKSPACE_HIGH)
+    lo[0:3], hi[0:3] = ws_lo, ws_hi
+    lo[3], hi[3] = 0.0, 2 * scene.FINGER_MAX
+    for k in range(len(scene.OBJECTS)):
+        o = 4 + 5 * k
+        lo[o:o + 3], hi[o:o + 3] = (ws_lo[0], ws_lo[1], 0.0), ws_hi
+        lo[o + 3:o + 5], hi[o + 3:o + 5] = -1.0, 1.0
+    lo[-2], hi[-2] = 0.0, scene.DRAWER_MAX_OPEN
+    lo[-1], hi[-1] = -scene.BUTTON_TRAVEL, 0.002  # at rest the spring holds it 0.5 mm above 0
+    return lo, hi
+
+
 def yaw_of_quat(q: np.ndarray) -> float:
     """Returns the yaw (rotation about world ``z``) of a ``(w, x, y, z)`` quaternion."""
     w, x, y, z = q

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from ppl_rl.envs.sim import state_bounds as tabletop_state_bounds
 from ppl_rl.envs.skills import SkillSpec, tabletop_skills
 
 
@@ -23,6 +27,8 @@ class Suite:
 
     name: str
     skills: list[SkillSpec] = field(default_factory=list)
+    #: ``() -> (low, high)``: the range of every state dimension in the suite's scene.
+    state_bounds: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None
 
     def __post_init__(self) -> None:
         for i, s in enumerate(self.skills):
@@ -55,7 +61,7 @@ class Suite:
             ) from None
 
 
-_SUITES = {"tabletop": tabletop_skills}
+_SUITES = {"tabletop": (tabletop_skills, tabletop_state_bounds)}
 
 
 def list_suites() -> list[str]:
@@ -71,4 +77,5 @@ def get_suite(name: str) -> Suite:
     """
     if name not in _SUITES:
         raise KeyError(f"Unknown suite {name!r}; valid suites are {list_suites()}.")
-    return Suite(name, _SUITES[name]())
+    skills, bounds = _SUITES[name]
+    return Suite(name, skills(), state_bounds=bounds)

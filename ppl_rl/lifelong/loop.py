@@ -498,6 +498,10 @@ class LifelongExperiment:
         # Actions are bounded by the env's action spec: normalise with those bounds (not the
         # pre-training data's range), so that later skills' actions are never out of range.
         stats[keys.ACTION] = dict(stats[keys.ACTION], min=-torch.ones(adim), max=torch.ones(adim))
+        if self.cfg.policy.state_bounds == "env":
+            # The scene's ranges, not the pre-training data's: see ``ppl_rl.envs.sim.state_bounds``.
+            lo, hi = self.suite.state_bounds()
+            stats[keys.STATE] = dict(stats[keys.STATE], min=torch.from_numpy(lo), max=torch.from_numpy(hi))
         self.strategy = make_strategy(self.cfg, pre_ds[0].state_dim, adim, self.text.embed_dim, stats)
         return self.strategy
 

@@ -217,3 +217,15 @@ def test_parallel_env_two_workers():
         assert td[("next", *keys.STATE)].shape == (2, 3, STATE_DIM)
     finally:
         penv.close()
+
+
+@pytest.mark.parametrize("skill", ["place_cube_on_plate", "press_button", "open_drawer"])
+def test_expert_states_lie_within_the_state_bounds(skill):
+    from ppl_rl.envs import get_suite, make_expert
+
+    lo, hi = get_suite("tabletop").state_bounds()
+    assert lo.shape == hi.shape == (31,) and (hi > lo).all()  # no dimension is constant
+    env = make_env(skill=skill, render=False, seed=3)
+    td = env.rollout(env.skill.horizon, policy=make_expert(env, seed=3))
+    states = td["next", "observation", "state"].numpy()
+    assert (states >= lo - 1e-6).all() and (states <= hi + 1e-6).all()

@@ -260,3 +260,20 @@ def test_study_report_from_finished_folders(ppl_results, workdir):
     assert (workdir / "report" / "prompt_weights.png").exists()
     with pytest.raises(SystemExit, match="no results.json"):
         study_report.main([f"out={workdir / 'report2'}", str(workdir / "nowhere")])
+
+
+def test_state_is_normalised_with_the_scene_bounds(workdir, ppl_results):
+    import torch
+
+    from ppl_rl.envs import get_suite
+
+    cfg = load_config([*SMOKE, "method=ppl", f"run_dir={workdir / 'ppl'}"])
+    strategy, _ = LifelongExperiment(cfg, progress=False).restore()
+    lo, hi = get_suite("tabletop").state_bounds()
+    norm = strategy.policy.normalizer
+    # Dimensions that never move in the smoke pre-training demos (the button, the banana's
+    # height) keep a non-degenerate scale: 2 / (hi - lo) of the scene's range.
+    x = torch.from_numpy((lo + hi) / 2).reshape(1, -1)
+    assert torch.allclose(norm.normalize("state", x), torch.zeros_like(x), atol=1e-5)
+    x_hi = torch.from_numpy(hi).reshape(1, -1)
+    assert torch.allclose(norm.normalize("state", x_hi), torch.ones_like(x_hi), atol=1e-5)
