@@ -15,7 +15,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 from fake_env import TOL, ReachEnv, expert_policy, noisy_policy, right_only_policy, target_of_seed
 
-from ppl_rl import keys
+from ppl_rl import data, keys
 from ppl_rl.evaluation import (
     EpisodeSeeder,
     EvalResult,
@@ -56,7 +56,6 @@ def test_episode_seeds_are_fixed_prefix_stable_and_skill_specific():
 
 
 def test_evaluation_seeds_differ_from_demo_seeds():
-    data = pytest.importorskip("ppl_rl.data")
     for skill in range(9):
         demo = set(data.episode_seeds(0, skill, 500))
         assert not demo & set(episode_seeds(0, skill, 100))

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import pytest
-
-envs = pytest.importorskip("ppl_rl.envs")
-
+from ppl_rl import envs
 from ppl_rl.evaluation import episode_seeds, evaluate_policy, evaluate_skills
 
 

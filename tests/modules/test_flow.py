@@ -12,6 +12,7 @@ from torchrl.data import Bounded, Composite, LazyTensorStorage, ReplayBuffer, Un
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+from ppl_rl import envs
 from ppl_rl.keys import FLOW, IMAGE
 from ppl_rl.modules.flow import FLOW_BACKENDS, OpticalFlowTransform, RaftFlow, compute_flow
 
@@ -180,10 +181,7 @@ def test_transformed_env_in_compose_and_batched_partial_reset():
     assert (inner_mean(nxt[FLOW])[:, 0].sub(1.0).abs() < 0.3).all()
 
 
-def test_with_package_env_if_available():
-    envs = pytest.importorskip("ppl_rl.envs")
-    if not hasattr(envs, "make_env"):
-        pytest.skip("ppl_rl.envs.make_env is not available")
+def test_with_package_env():
     env = TransformedEnv(envs.make_env(image_size=64, seed=0), OpticalFlowTransform())
     check_env_specs(env)
     td = env.reset()
