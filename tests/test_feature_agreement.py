@@ -113,7 +113,7 @@ def test_eval_env_inputs_equal_training_windows(cfg, dataset):
                 assert torch.equal(obs[keys.IMAGE], window[keys.IMAGE][-1]), f"{where}: image"
                 assert torch.equal(obs[keys.STATE], window[keys.STATE]), f"{where}: state"
                 assert obs[keys.STATE_HISTORY].shape == (cfg.policy.n_obs_steps, dataset.state_dim)
-                assert torch.equal(obs[keys.STATE_HISTORY], window[keys.STATE_HISTORY]), f"{where}: state history"
+                assert torch.equal(obs[keys.STATE_HISTORY], window[keys.STATE_HISTORY]), f"{where}: history"
                 assert_flow_matches(obs[keys.FLOW], window[keys.FLOW], where)
                 n += 1
             assert n == int(dataset.episode_lengths[episode])
@@ -128,8 +128,9 @@ def test_comparison_sees_an_off_by_one_step(cfg, dataset):
         h0 = windows[0][keys.STATE_HISTORY]
         assert torch.equal(h0[0], h0[-1])  # padded by repeating the first observation
         assert torch.count_nonzero(windows[0][keys.FLOW]) == 0
-        late = sum(torch.equal(a[keys.STATE_HISTORY], b[keys.STATE_HISTORY]) for a, b in zip(windows, windows[1:]))
-        late_flow = sum(torch.equal(a[keys.FLOW], b[keys.FLOW]) for a, b in zip(windows, windows[1:]))
+        pairs = list(zip(windows, windows[1:]))
+        late = sum(torch.equal(a[keys.STATE_HISTORY], b[keys.STATE_HISTORY]) for a, b in pairs)
+        late_flow = sum(torch.equal(a[keys.FLOW], b[keys.FLOW]) for a, b in pairs)
         # (the flow repeats only where nothing in view moves for two steps, e.g. while the gripper closes)
         assert late == 0 and late_flow < len(windows) // 4
 
@@ -149,7 +150,7 @@ def test_batched_eval_env_inputs_equal_training_windows(cfg, dataset):
             for i in [i for i in range(n) if t < lengths[i]]:
                 where = f"element {i}, step {t}"
                 window = training_window(dataset, i, t)
-                assert torch.equal(td[i][keys.STATE_HISTORY], window[keys.STATE_HISTORY]), f"{where}: state history"
+                assert torch.equal(td[i][keys.STATE_HISTORY], window[keys.STATE_HISTORY]), f"{where}: history"
                 assert_flow_matches(td[i][keys.FLOW], window[keys.FLOW], where)
             td = step_mdp(env.step(td.set(keys.ACTION, actions[:, t].clone())))
     finally:

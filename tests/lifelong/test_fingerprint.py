@@ -30,7 +30,8 @@ IDS = {s: get_suite("tabletop").skill(s).index for s in SKILLS}
 
 
 def _stats() -> dict:
-    ones = {"min": -torch.ones(S_DIM), "max": torch.ones(S_DIM), "mean": torch.zeros(S_DIM), "std": torch.ones(S_DIM)}
+    ones = {"min": -torch.ones(S_DIM), "max": torch.ones(S_DIM), "mean": torch.zeros(S_DIM),
+            "std": torch.ones(S_DIM)}
     return {keys.STATE: ones, keys.ACTION: {k: v[:A_DIM] for k, v in ones.items()}}
 
 
@@ -105,7 +106,7 @@ def _check_every_tensor(s, learned: list[str]) -> int:
             for c in cases:
                 moved = s.fingerprint(c[0], IDS[c[0]], c[1]) != base[c]
                 if t.data_ptr() in skip[c]:
-                    assert not moved, f"{s.name} {c}: {name} is not read by the policy, yet moves the fingerprint"
+                    assert not moved, f"{s.name} {c}: {name} is not read by the policy, yet moves it"
                 else:
                     assert moved, f"{s.name} {c}: a bit flip in {name} leaves the fingerprint unchanged"
                 n += 1
