@@ -19,8 +19,8 @@ matplotlib.use("Agg")  # headless; must precede pyplot
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ppl_rl.lifelong.metrics import SuccessMatrix
-from ppl_rl.rundir import atomic_write_bytes
+from ppl_rl.fileio import atomic_write_bytes
+from ppl_rl.metrics import SuccessMatrix
 
 __all__ = [
     "plot_learning_curves",

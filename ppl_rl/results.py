@@ -5,7 +5,7 @@ side under ``lifelong``. Layout (schema version 1)::
 
     schema_version   1
     package_version  ppl_rl version that wrote the file
-    method           e.g. "ppl", "sequential", "er", "lora", "dit", "moe"
+    method           a key of ppl_rl.lifelong.strategies.STRATEGIES ("ppl", "er", "multitask"...)
     config           the run's configuration (dict)
     text_encoder     TextEmbedding.describe() (encoder, model id, dim) or null
     suite            skill-suite name
@@ -32,7 +32,7 @@ side under ``lifelong``. Layout (schema version 1)::
 
 ``EvalResult`` entries are :meth:`ppl_rl.evaluation.EvalResult.to_dict` dicts (success rate,
 Wilson 95% interval, per-episode successes, lengths and seeds, wall time). Metrics follow
-:mod:`ppl_rl.lifelong.metrics`. Undefined metrics are ``null``: JSON has no NaN.
+:mod:`ppl_rl.metrics`. Undefined metrics are ``null``: JSON has no NaN.
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ from pathlib import Path
 from typing import Any
 
 from ppl_rl import __version__
-from ppl_rl.lifelong.metrics import SuccessMatrix
-from ppl_rl.rundir import atomic_write_json
+from ppl_rl.fileio import atomic_write_json
+from ppl_rl.metrics import SuccessMatrix
 
 __all__ = [
     "MODES",

@@ -7,9 +7,10 @@ A run folder holds::
     <run>/checkpoints/<name>.pt          checkpoints (torch.save)
     <run>/checkpoints/<name>.pt.sha256   their digests
 
-Every file is written atomically (temporary file in the same folder, ``fsync``, ``os.replace``), so
-a crash leaves either the previous file or the new one, never a torn one. A checkpoint's digest is
-checked on load, so a truncated or corrupted file is detected and named in the error.
+Every file is written atomically (:mod:`ppl_rl.fileio`: temporary file in the same folder, ``fsync``,
+``os.replace``), so a crash leaves either the previous file or the new one, never a torn one. A
+checkpoint's digest is checked on load, so a truncated or corrupted file is detected and named in
+the error.
 """
 
 from __future__ import annotations
@@ -19,11 +20,15 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
+
+# The writers are re-exported: they lived here before ppl_rl.fileio, and code outside this
+# package's run-folder layer (docs/learning/plot.py) still imports them from this module.
+from ppl_rl.fileio import _fsync_dir, atomic_write_bytes, atomic_write_json, atomic_write_text
 
 __all__ = [
     "CheckpointError",
@@ -49,58 +54,8 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, truncated or corrupted."""
 
 
-def _fsync_dir(path: Path) -> None:
-    # Makes the rename itself durable; not available on every platform (e.g. Windows).
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Writes ``data`` to ``path`` atomically (tmp in the same folder + fsync + ``os.replace``).
-
-    Args:
-        path: destination file; its folder is created if needed.
-        data: the bytes to write.
-
-    Returns:
-        The destination path.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Writes ``text`` (UTF-8) to ``path`` atomically; see :func:`atomic_write_bytes`."""
-    return atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Writes ``obj`` as indented JSON to ``path`` atomically (``NaN`` is refused)."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
-
-
 def flatten_config(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested dict to one level, keys joined with dots (``{"a": {"b": 1}}`` -> ``{"a.b": 1}``)."""
     out: dict[str, Any] = {}
     for k, v in d.items():
         key = f"{prefix}.{k}" if prefix else str(k)
@@ -232,6 +187,21 @@ class RunDir:
         json.dumps(payload, allow_nan=False)  # fail before touching the journal
         self._state["done"][step] = {"payload": payload}
         atomic_write_json(self.state_file, self._state)
+
+    def journaled(self, step: str, compute: Callable[[], Any]) -> Any:
+        """The payload of ``step``: read back when it is done, else ``compute()``\ d and recorded.
+
+        Example:
+            >>> import tempfile
+            >>> run = RunDir(tempfile.mkdtemp() + "/run", {})
+            >>> run.journaled("eval", lambda: {"success": 0.5}), run.journaled("eval", lambda: 1 / 0)
+            ({'success': 0.5}, {'success': 0.5})
+        """
+        if self.is_done(step):
+            return self.payload(step)
+        payload = compute()
+        self.mark_done(step, payload)
+        return payload
 
     def payload(self, step: str) -> Any:
         """The payload recorded with ``step``.

@@ -96,7 +96,7 @@ def cost_table(runs: Sequence[Mapping[str, Any]]) -> str:
 def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, command: str = "") -> Path:
     """Writes ``<out>/RESULTS.md`` and the study figures; returns the markdown path."""
     from ppl_rl import plotting
-    from ppl_rl.rundir import atomic_write_text
+    from ppl_rl.fileio import atomic_write_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -31,7 +31,8 @@ def main(argv: list[str] | None = None) -> dict:
     from ppl_rl.config import check_int, config_error
     from ppl_rl.envs import valid_lighting
     from ppl_rl.lifelong.loop import LifelongExperiment, default_run_dir
-    from ppl_rl.rundir import CONFIG_FILE, atomic_write_json
+    from ppl_rl.fileio import atomic_write_json
+    from ppl_rl.rundir import CONFIG_FILE
 
     argv = list(sys.argv[1:] if argv is None else argv)
     own = {"lightings", "episodes", "overwrite_lighting", "upto_stage", "skills", "modes", "out"}

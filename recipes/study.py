@@ -81,17 +81,17 @@ def _pretraining_source(run_dir: Path, method: str, seed: int, search: list[Path
     A run folder that exists keeps the choice it was created with (its ``config.json``), so a
     restarted study resumes every run with the configuration it began with.
     """
-    from ppl_rl.lifelong.loop import PRETRAIN_FAMILY
+    from ppl_rl.lifelong.pretraining import finished_pretraining_at
+    from ppl_rl.lifelong.strategies import pretraining_kin
+    from ppl_rl.rundir import CONFIG_FILE
 
-    if (run_dir / "config.json").exists():
-        value = json.loads((run_dir / "config.json").read_text()).get("pretrain_from")
+    if (run_dir / CONFIG_FILE).exists():
+        value = json.loads((run_dir / CONFIG_FILE).read_text()).get("pretrain_from")
         return Path(value) if value else None
-    family = PRETRAIN_FAMILY.get(method, method)
-    kin = [method] + [m for m, f in PRETRAIN_FAMILY.items() if f == family and m != method]
     for folder in search:
-        for m in kin:
+        for m in pretraining_kin(method):
             candidate = folder / f"{m}_seed{seed}"
-            if candidate != run_dir and (candidate / "checkpoints" / "pretrain_final.pt").exists():
+            if candidate != run_dir and finished_pretraining_at(candidate):
                 return candidate
     return None
 

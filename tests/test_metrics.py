@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from ppl_rl.lifelong.metrics import SuccessMatrix
+from ppl_rl.metrics import SuccessMatrix
 
 SKILLS = ["a", "b", "c"]
 #            a     b     c       (skill)

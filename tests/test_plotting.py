@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from ppl_rl.lifelong.metrics import SuccessMatrix
+from ppl_rl.metrics import SuccessMatrix
 from ppl_rl.plotting import plot_learning_curves, plot_prompt_weights, plot_success_matrix, plot_transfer_bars
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

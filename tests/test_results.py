@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-import ppl_rl.rundir as rundir_mod
+import ppl_rl.fileio as fileio_mod
 from ppl_rl.evaluation import EvalResult, wilson_interval
 from ppl_rl.results import (
     RESULTS_SCHEMA,
@@ -30,7 +30,7 @@ def er(rate: float, n: int = 10) -> EvalResult:
 
 def make(method="ppl", modes=("scoped", "open"), n_stages=3):
     # FWT (best checkpoint) a=0.8, b=0.9, c=0.7; off-diagonal evaluations in "open" reproduce the
-    # hand-made matrix of tests/lifelong/test_metrics.py:
+    # hand-made matrix of tests/test_metrics.py:
     #   R = [[0.8, -, -], [0.6, 0.9, -], [0.4, 0.5, 0.7]]
     # and "scoped" forgets nothing (R[i][j] = F_j).
     stages = [
@@ -88,7 +88,7 @@ def test_build_computes_matrix_and_metrics():
     op = r["lifelong"]["open"]
     assert op["success_matrix"]["skills"] == ["a", "b", "c"]
     assert op["success_matrix"]["matrix"] == [[0.8, None, None], [0.6, 0.9, None], [0.4, 0.5, 0.7]]
-    # Values worked out in tests/lifelong/test_metrics.py.
+    # Values worked out in tests/test_metrics.py.
     assert op["fwt"]["mean"] == pytest.approx(0.8)
     assert op["bwt"]["per_stage"] == pytest.approx({"b": -0.2, "c": -0.4})
     assert op["bwt"]["mean"] == pytest.approx(-0.3)
@@ -114,7 +114,7 @@ def test_single_stage_and_no_stage():
     assert one["lifelong"]["open"]["bwt"]["mean"] is None
     assert one["lifelong"]["open"]["fwt"]["mean"] == pytest.approx(0.8)
     validate_results(one)
-    mtl = make(method="dit", modes=())
+    mtl = make(method="multitask", modes=())
     assert mtl["lifelong"] == {}
     validate_results(mtl)
 
@@ -182,7 +182,7 @@ def test_write_is_atomic_refuses_overwrite_and_round_trips(tmp_path, monkeypatch
     with pytest.raises(FileExistsError, match="overwrite=True"):
         write_results(path, make(method="other"))
     # A crash before the rename leaves the old file intact.
-    monkeypatch.setattr(rundir_mod.os, "replace", lambda *a: (_ for _ in ()).throw(OSError("crash")))
+    monkeypatch.setattr(fileio_mod.os, "replace", lambda *a: (_ for _ in ()).throw(OSError("crash")))
     with pytest.raises(OSError):
         write_results(path, make(method="other"), overwrite=True)
     monkeypatch.undo()
@@ -201,13 +201,13 @@ def test_load_rejects_invalid_file(tmp_path):
 
 
 def test_markdown_table():
-    md = results_to_markdown([make(), make(method="dit", modes=())])
+    md = results_to_markdown([make(), make(method="multitask", modes=())])
     lines = md.strip().splitlines()
     assert lines[0] == (
         "| method | pretrain avg | FWT a | FWT b | FWT c | FWT avg | BWT | NBT | AUC | BWT pretrain |"
     )
     assert lines[2] == "| ppl (scoped) | 0.75 | 0.80 | 0.90 | 0.70 | 0.80 | 0.00 | 0.00 | 0.80 | 0.00 |"
     assert lines[3] == "| ppl (open) | 0.75 | 0.80 | 0.90 | 0.70 | 0.80 | -0.30 | 0.35 | 0.67 | -0.08 |"
-    assert lines[4] == "| dit | 0.75 | – | – | – | – | – | – | – | – |"
+    assert lines[4] == "| multitask | 0.75 | – | – | – | – | – | – | – | – |"
     with pytest.raises(ValueError):
         results_to_markdown([])

@@ -8,8 +8,10 @@ import os
 import pytest
 import torch
 
+import ppl_rl.fileio as fileio_mod
 import ppl_rl.rundir as rundir_mod
-from ppl_rl.rundir import CheckpointError, ConfigMismatchError, RunDir, atomic_write_json, config_diff
+from ppl_rl.fileio import atomic_write_json
+from ppl_rl.rundir import CheckpointError, ConfigMismatchError, RunDir, config_diff
 
 CFG = {"seed": 0, "optim": {"lr": 1e-4, "betas": [0.9, 0.95]}, "method": "ppl"}
 
@@ -141,11 +143,18 @@ def test_crash_after_replace_before_sidecar_rewrite_loads_new(tmp_path, monkeypa
 def test_atomic_json_crash_leaves_old_file(tmp_path, monkeypatch):
     target = tmp_path / "state.json"
     atomic_write_json(target, {"a": 1})
-    monkeypatch.setattr(rundir_mod.os, "replace", lambda *a: (_ for _ in ()).throw(OSError("crash")))
+    monkeypatch.setattr(fileio_mod.os, "replace", lambda *a: (_ for _ in ()).throw(OSError("crash")))
     with pytest.raises(OSError):
         atomic_write_json(target, {"a": 2})
     assert json.loads(target.read_text()) == {"a": 1}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["state.json"]
+
+
+def test_writers_are_still_importable_from_rundir():
+    # Code outside the package's own files imports them from their former home.
+    assert rundir_mod.atomic_write_json is fileio_mod.atomic_write_json
+    assert rundir_mod.atomic_write_text is fileio_mod.atomic_write_text
+    assert rundir_mod.atomic_write_bytes is fileio_mod.atomic_write_bytes
 
 
 def test_journal_resume_and_errors(tmp_path):
@@ -162,6 +171,23 @@ def test_journal_resume_and_errors(tmp_path):
     with pytest.raises(ValueError):
         again.mark_done("bad", {"x": float("nan")})
     assert not RunDir(tmp_path / "run", CFG).is_done("bad")
+
+
+def test_journaled_step_is_computed_once(tmp_path):
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return {"n": len(calls)}
+
+    run = RunDir(tmp_path / "run", CFG)
+    assert run.journaled("eval", compute) == {"n": 1}
+    assert run.journaled("eval", compute) == {"n": 1}
+    assert RunDir(tmp_path / "run", CFG).journaled("eval", compute) == {"n": 1}
+    assert calls == [1]
+    with pytest.raises(ZeroDivisionError):
+        run.journaled("failing", lambda: 1 / 0)
+    assert not run.is_done("failing")
 
 
 def test_corrupt_journal_is_reported(tmp_path):

@@ -1,8 +1,10 @@
 """The methods of the comparison, one strategy each, on one shared backbone.
 
 A strategy owns the trainable modules of a method and decides, per stage, which parameters train,
-which data they see and how an old skill is evaluated. Everything else (data, budget, evaluation,
-checkpoints) is the stage loop's (:mod:`ppl_rl.lifelong.loop`), identical for every method.
+which data they see (ER's replay buffers included), how an old skill is evaluated, which runs share
+its pre-training and what it reports beyond success (prompt weights). Everything else (data,
+budget, evaluation, checkpoints) is the stage loop's (:mod:`ppl_rl.lifelong.loop`), identical for
+every method, which asks the strategy rather than testing the method's name.
 
 =============================  ===================  ===================  =================
 method                         pre-training         new skill            sees old data
@@ -29,6 +31,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
+from ppl_rl import keys
 from ppl_rl.config import LIFELONG_LR, METHODS, Config
 from ppl_rl.modules.actor import DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
 from ppl_rl.modules.lora import TaskLoRA
@@ -51,10 +54,16 @@ class Strategy:
     """
 
     name = "multitask"
+    #: Methods with the same family pre-train with the same computation (modules, loss,
+    #: parameters), so a run may copy the pre-training of another (``pretrain_from``).
+    pretrain_family = "multitask"
     #: Whether the method has a lifelong stage.
     lifelong = False
     #: Whether the method uses primitive prompts.
     uses_prompts = False
+    #: What the prompt query reads (``text`` or ``text_flow``), for figure labels; ``None``
+    #: without prompts.
+    prompt_query_type: str | None = None
     ffn = "mlp"
 
     def __init__(self, cfg: Config, state_dim: int, action_dim: int, text_dim: int, stats: dict) -> None:
@@ -89,6 +98,21 @@ class Strategy:
         """Whether the method's policy reads optical flow (its datasets and envs then provide it)."""
         return False
 
+    @property
+    def learn_mode(self) -> str:
+        """Mode of the evaluations made while a skill is learned (FWT checkpoints, digests).
+
+        ``scoped`` for prompt methods: a skill is registered with the pool when its stage starts,
+        so its scope is every component and the later ``scoped`` evaluations of that skill repeat
+        the very same arithmetic (BWT exactly 0). Other methods have one mode, ``open``.
+        """
+        return "scoped" if self.uses_prompts else "open"
+
+    def eval_modes(self) -> list[str]:
+        """The inference modes old skills are evaluated in: ``prompt.modes``, or ``open`` only
+        for methods without prompts."""
+        return list(self.cfg.prompt.modes) if self.uses_prompts else ["open"]
+
     # ------------------------------------------------------------------ structure
     def prompt_module(self) -> TensorDictModuleBase | None:
         """TensorDict module writing ``PROMPT`` from a batch, or ``None`` (no prompts)."""
@@ -121,9 +145,19 @@ class Strategy:
         """
 
     # ------------------------------------------------------------------ training
-    def train_data(self, stage: int, skill: str, current: Any, earlier: Sequence[Any]) -> Any:
+    def train_data(self, stage: int, skill: str, current: Any) -> Any:
         """The sampler of a lifelong stage; only the current skill's data by default."""
         return current
+
+    def learned(self, datasets: Sequence[Any]) -> None:
+        """Called when the skills of ``datasets`` are learned: the pre-training skills when the
+        lifelong sequence starts, then each stage's skill once its stage is trained (and when a
+        resumed run passes it again). Nothing to keep by default; ER keeps bounded replay."""
+
+    def stage_facts(self) -> dict[str, Any]:
+        """Method-specific facts added to the results entry of the stage just learned (ER's
+        ``replay_bytes``); none by default."""
+        return {}
 
     def loss(self, batch: TensorDictBase) -> TensorDictBase:
         return self.loss_module(batch)
@@ -153,6 +187,11 @@ class Strategy:
         """Structural facts for results (components, adapters)."""
         return {}
 
+    def prompt_weights(self, rollout: TensorDictBase) -> torch.Tensor | None:
+        """The prompt-pool weights ``alpha`` ``[T, M]`` of the policy at every step of ``rollout``
+        (``open`` mode, the paper's weight-response figure); ``None`` for methods without prompts."""
+        return None
+
     def fingerprint(self, skill: str, skill_id: int, mode: str = "open") -> str:
         """sha256 of every tensor the policy of ``skill`` computes with (and how).
 
@@ -176,6 +215,7 @@ class MoEStrategy(Strategy):
     """Multi-task diffusion transformer whose feed-forwards are top-k routed experts."""
 
     name = "moe"
+    pretrain_family = "moe"
     ffn = "moe"
 
 
@@ -197,9 +237,24 @@ class ERStrategy(SequentialStrategy):
 
     name = "er"
 
-    def train_data(self, stage: int, skill: str, current: Any, earlier: Sequence[Any]) -> Any:
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        #: One bounded in-memory buffer per learned skill, in learning order.
+        self.replay: list[Any] = []
+
+    def learned(self, datasets: Sequence[Any]) -> None:
+        from ppl_rl.data.dataset import make_replay_subset
+
+        b = self.cfg.baseline
+        self.replay += [make_replay_subset(d, b.er_episodes_per_skill, seed=self.cfg.seed) for d in datasets]
+
+    def stage_facts(self) -> dict[str, Any]:
+        return {"replay_bytes": int(sum(r.nbytes() for r in self.replay))}
+
+    def train_data(self, stage: int, skill: str, current: Any) -> Any:
         from ppl_rl.data.dataset import MultiSkillDataset
 
+        earlier = self.replay
         if not earlier:
             return current
         frac = self.cfg.baseline.er_replay_fraction
@@ -225,11 +280,7 @@ class LoRAStrategy(Strategy):
         self._training_skill: str | None = None
 
     def _enable_adapters(self, enabled: bool) -> None:
-        from peft.tuners.tuners_utils import BaseTunerLayer
-
-        for m in self.policy.model.modules():
-            if isinstance(m, BaseTunerLayer):
-                m.enable_adapters(enabled)
+        _PeftRules.enable_adapters(self.policy.model, enabled)
 
     def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
         self.modules.requires_grad_(False)  # encoders too, not only the transformer
@@ -253,8 +304,35 @@ class LoRAStrategy(Strategy):
 
     def _fingerprint_tensors(self, skill: str, skill_id: int, mode: str):
         # A skill's policy reads the backbone and its own adapter only (none for pre-training skills).
-        for name, value in super()._fingerprint_tensors(skill, skill_id, mode):
-            if "lora_" not in name or name.split(".")[-2] == skill:
+        yield from _PeftRules.tensors_of_adapter(super()._fingerprint_tensors(skill, skill_id, mode), skill)
+
+
+class _PeftRules:
+    """The two things :class:`LoRAStrategy` needs from peft that :class:`~ppl_rl.modules.lora.TaskLoRA`
+    does not offer, kept here in one place.
+
+    ``TaskLoRA`` (``ppl_rl/modules/lora.py``, not this module's to change) can select an adapter
+    but not run with none (pre-training skills run on the bare backbone), and does not say which
+    state-dict names belong to an adapter. Until it does, this helper toggles peft's
+    ``BaseTunerLayer`` itself and repeats ``TaskLoRA.adapter_parameters``'s naming rule
+    (``...lora_A.<adapter>.weight``); a change to either in modules/ must be mirrored here.
+    """
+
+    @staticmethod
+    def enable_adapters(model: nn.Module, enabled: bool) -> None:
+        """Switches every LoRA wrapper of ``model`` on (the active adapter) or off (bare backbone)."""
+        from peft.tuners.tuners_utils import BaseTunerLayer
+
+        for m in model.modules():
+            if isinstance(m, BaseTunerLayer):
+                m.enable_adapters(enabled)
+
+    @staticmethod
+    def tensors_of_adapter(named: Any, adapter: str):
+        """The ``(name, tensor)`` pairs of ``named`` that the backbone with ``adapter`` computes with:
+        every non-LoRA tensor and ``adapter``'s LoRA weights (none for a skill without adapter)."""
+        for name, value in named:
+            if "lora_" not in name or name.split(".")[-2] == adapter:
                 # peft renames a wrapped layer's weight `<layer>.base_layer.weight`; a disabled
                 # wrapper computes exactly the base layer, so the name must not matter.
                 yield name.replace(".base_layer.", "."), value
@@ -268,6 +346,7 @@ class PPLStrategy(Strategy):
     """
 
     name = "ppl"
+    pretrain_family = "ppl"
     lifelong = True
     uses_prompts = True
     query_type = "text_flow"
@@ -294,6 +373,14 @@ class PPLStrategy(Strategy):
     @classmethod
     def reads_flow(cls, cfg: Config) -> bool:
         return cls._query_type(cfg) == "text_flow"
+
+    @property
+    def prompt_query_type(self) -> str:
+        return self.query.query_type
+
+    def prompt_weights(self, rollout: TensorDictBase) -> torch.Tensor:
+        _, weights = self.pool.compute(self.query(rollout)[keys.PROMPT_QUERY])
+        return weights
 
     def prompt_module(self) -> TensorDictModuleBase | None:
         return _PoolPrompt(self)
@@ -349,12 +436,7 @@ class PPLStrategy(Strategy):
         uses_pool = self.pool_active and (mode == "open" or int(skill_id) in self.pool.skills)
         n_chunks = len(self.pool.chunk_sizes)
         if uses_pool and mode == "scoped":
-            # Chunks beyond the skill's scope take no part in its prompt.
-            scope, total, n_chunks = self.pool.scope(int(skill_id)), 0, 0
-            for size in self.pool.chunk_sizes:
-                if total + size > scope:
-                    break
-                total, n_chunks = total + size, n_chunks + 1
+            n_chunks = _chunks_in_scope(self.pool, int(skill_id))
         for name, value in super()._fingerprint_tensors(skill, skill_id, mode):
             if name.startswith(("pool.", "query.")):
                 if not uses_pool or name.endswith("_extra_state"):
@@ -364,10 +446,27 @@ class PPLStrategy(Strategy):
             yield name, value
 
 
+def _chunks_in_scope(pool: PrimitivePromptPool, skill_id: int) -> int:
+    """How many of the pool's chunks (``pool.P[i]``) take part in ``skill_id``'s scoped prompt.
+
+    The pool knows a skill's scope as a number of components but has no call naming the chunks
+    (the ``pool.P.<i>`` state-dict entries) inside it; this re-derives them from
+    ``pool.chunk_sizes``, which ``ppl_rl/modules/prompt_pool.py`` (not this module's) must keep
+    meaning "component counts of the chunks, in order".
+    """
+    scope, total, n_chunks = pool.scope(skill_id), 0, 0
+    for size in pool.chunk_sizes:
+        if total + size > scope:
+            break
+        total, n_chunks = total + size, n_chunks + 1
+    return n_chunks
+
+
 class PPLTextStrategy(PPLStrategy):
     """PPL ablation: the prompt query sees the instruction only (no optical flow)."""
 
     name = "ppl_text"
+    pretrain_family = "ppl_text"
     query_type = "text"
 
 
@@ -375,11 +474,17 @@ class PPLNoPretrainStrategy(PPLStrategy):
     """PPL ablation: the backbone is pre-trained without prompts; prompts start at lifelong."""
 
     name = "ppl_no_pretrain_prompts"
+    pretrain_family = "ppl_no_pretrain_prompts"
     pretrain_prompts = False
 
 
 class _PoolPrompt(TensorDictModuleBase):
-    """Query network then prompt pool, as one module writing ``PROMPT`` (or nothing when idle)."""
+    """Query network then prompt pool, as one module writing ``PROMPT`` (or nothing when idle).
+
+    The pool has one mode attribute shared by every caller and no per-call mode argument, so the
+    forward sets the mode it needs and puts the previous one back (not thread-safe; nothing here
+    runs two policies of one strategy at once).
+    """
 
     def __init__(self, strategy: PPLStrategy, mode: str = "open") -> None:
         super().__init__()
@@ -422,10 +527,25 @@ STRATEGIES: dict[str, type[Strategy]] = {
 assert set(STRATEGIES) == set(METHODS)
 
 
+def strategy_class(method: str) -> type[Strategy]:
+    """The strategy class of ``method`` (for what is known before a strategy is built).
+
+    Raises:
+        ValueError: unknown method; the message lists the valid ones.
+    """
+    if method not in STRATEGIES:
+        raise ValueError(f"unknown method {method!r}; valid: {', '.join(STRATEGIES)}")
+    return STRATEGIES[method]
+
+
+def pretraining_kin(method: str) -> list[str]:
+    """The methods whose pre-training is that of ``method`` (same family), ``method`` first."""
+    family = strategy_class(method).pretrain_family
+    return [method] + [m for m, cls in STRATEGIES.items() if cls.pretrain_family == family and m != method]
+
+
 def make_strategy(cfg: Config, state_dim: int, action_dim: int, text_dim: int, stats: dict) -> Strategy:
     """Builds the strategy of ``cfg.method``."""
-    if cfg.method not in STRATEGIES:
-        raise ValueError(f"unknown method {cfg.method!r}; valid: {', '.join(STRATEGIES)}")
-    strategy = STRATEGIES[cfg.method](cfg, state_dim, action_dim, text_dim, stats)
+    strategy = strategy_class(cfg.method)(cfg, state_dim, action_dim, text_dim, stats)
     strategy.modules.to(cfg.device)
     return strategy

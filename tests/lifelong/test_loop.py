@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,13 +14,17 @@ from pathlib import Path
 import pytest
 
 from ppl_rl.config import load_config
-from ppl_rl.lifelong.loop import LifelongExperiment, run_experiment
+from ppl_rl.lifelong.loop import LifelongExperiment
 from ppl_rl.results import load_results, validate_results
 
 ROOT = Path(__file__).resolve().parents[2]
 SMOKE = ["profile=smoke", "eval.episodes=2"]
 
 pytestmark = pytest.mark.slow
+
+
+def _run(cfg, stop_after: str | None = None) -> dict:
+    return LifelongExperiment(cfg, progress=False).run_all(stop_after=stop_after)
 
 
 def _comparable(results: dict) -> dict:
@@ -44,7 +49,7 @@ def workdir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def ppl_results(workdir) -> dict:
     cfg = load_config([*SMOKE, "method=ppl", f"run_dir={workdir / 'ppl'}"])
-    return run_experiment(cfg, progress=False)
+    return _run(cfg)
 
 
 def test_ppl_smoke_results_follow_schema(ppl_results, workdir):
@@ -83,7 +88,7 @@ def test_ppl_lifelong_trains_only_new_components(ppl_results):
 
 def test_baseline_smoke_end_to_end(workdir):
     cfg = load_config([*SMOKE, "method=lora", "eval.videos=1", f"run_dir={workdir / 'lora'}"])
-    results = run_experiment(cfg, progress=False)
+    results = _run(cfg)
     validate_results(results)
     assert list((workdir / "lora" / "videos" / "pretrain" / "open").glob("*.mp4"))
     for png in ("learning_curves.png", "transfer_bars.png", "success_matrix_open.png"):
@@ -98,7 +103,7 @@ def test_baseline_smoke_end_to_end(workdir):
 def test_finished_run_is_returned_not_recomputed(ppl_results, workdir):
     cfg = load_config([*SMOKE, "method=ppl", f"run_dir={workdir / 'ppl'}"])
     t0 = time.perf_counter()
-    again = run_experiment(cfg, progress=False)
+    again = _run(cfg)
     assert time.perf_counter() - t0 < 30
     assert _comparable(again) == _comparable(json.loads(json.dumps(ppl_results)))
 
@@ -115,7 +120,7 @@ def test_pretraining_copied_from_another_run(ppl_results, workdir):
     # A lifelong-only setting may differ; the copied pre-training acts exactly as the original.
     cfg = load_config([*SMOKE, "method=ppl", "train.lr_lifelong=5e-3", f"pretrain_from={workdir / 'ppl'}",
                        f"run_dir={workdir / 'ppl_copy'}"])
-    copied = run_experiment(cfg, progress=False, stop_after="pretrain")
+    copied = _run(cfg, stop_after="pretrain")
     assert copied["stages"][0]["copied_from"] == str(workdir / "ppl")
     assert copied["stages"][0]["train_s"] == ppl_results["stages"][0]["train_s"]
     for skill, entry in copied["pretrain"]["per_skill"].items():
@@ -131,10 +136,10 @@ def test_pretraining_of_another_kind_is_not_copied(ppl_results, workdir, overrid
     cfg = load_config([*SMOKE, "method=ppl", override, f"pretrain_from={workdir / 'ppl'}",
                        f"run_dir={workdir / ('refused_' + key)}"])
     with pytest.raises(ValueError, match=f"pre-trains differently(.|\n)*{key}"):
-        run_experiment(cfg, progress=False, stop_after="pretrain")
+        _run(cfg, stop_after="pretrain")
     cfg = load_config([*SMOKE, f"pretrain_from={workdir / 'nowhere'}", f"run_dir={workdir / 'refused_missing'}"])
     with pytest.raises(FileNotFoundError, match="nowhere"):
-        run_experiment(cfg, progress=False, stop_after="pretrain")
+        _run(cfg, stop_after="pretrain")
 
 
 def test_killed_run_resumes_to_identical_results(ppl_results, workdir):
@@ -162,11 +167,48 @@ def test_killed_run_resumes_to_identical_results(ppl_results, workdir):
             os.killpg(proc.pid, signal.SIGKILL)
     assert not (run_dir / "results.json").exists()
     cfg = load_config(args[:-1])
-    resumed = run_experiment(cfg, progress=False)
+    resumed = _run(cfg)
     assert _comparable(resumed)["lifelong"] == _comparable(ppl_results)["lifelong"]
     assert _comparable(resumed)["pretrain"] == _comparable(ppl_results)["pretrain"]
     assert [s["trainable_parameters"] for s in resumed["stages"]] == [
         s["trainable_parameters"] for s in ppl_results["stages"]]
+
+
+def _journal_up_to(run_dir: Path, phase: str) -> None:
+    """Leaves ``run_dir`` as a kill right after ``checkpoints/<phase>_final.pt`` was saved does:
+    the journal up to the phase's last segment, no later checkpoint, no outputs."""
+    n_segments = load_config(SMOKE).eval.checkpoints_per_stage
+    keep = {"demos", *[f"pretrain/seg{j}" for j in range(n_segments)]}
+    if phase != "pretrain":
+        keep |= {"pretrain/train", "pretrain/eval", *[f"{phase}/seg{j}" for j in range(n_segments)]}
+    state_file = run_dir / "state.json"
+    state = json.loads(state_file.read_text())
+    assert f"{phase}/train" in state["done"] and keep <= set(state["done"])
+    state["done"] = {k: v for k, v in state["done"].items() if k in keep}
+    state_file.write_text(json.dumps(state))
+    later = ("stage",) if phase == "pretrain" else tuple(f"stage{k}_" for k in range(int(phase[5:]) + 1, 10))
+    for ck in (run_dir / "checkpoints").iterdir():
+        if ck.name.startswith(later):
+            ck.unlink()
+    assert (run_dir / "checkpoints" / f"{phase}_final.pt").exists()
+    for out in {*run_dir.glob("*.png"), *run_dir.glob("results.*"), *run_dir.glob("prompt_weights.*")}:
+        out.unlink()
+
+
+@pytest.mark.parametrize("phase", ["pretrain", "stage1"])
+def test_kill_between_final_checkpoint_and_done_mark_resumes(ppl_results, workdir, phase):
+    # The final checkpoint is saved before the phase's done mark: a kill between the two must
+    # resume (the phase is finished again, running no step) to the uninterrupted results.
+    run_dir = workdir / f"ppl_final_{phase}"
+    shutil.copytree(workdir / "ppl", run_dir)
+    config = json.loads((run_dir / "config.json").read_text())
+    (run_dir / "config.json").write_text(json.dumps(dict(config, run_dir=str(run_dir))))
+    _journal_up_to(run_dir, phase)
+    resumed = _run(load_config([*SMOKE, "method=ppl", f"run_dir={run_dir}"]))
+    for key in ("pretrain", "stages", "lifelong", "structure"):
+        assert _comparable(resumed)[key] == _comparable(json.loads(json.dumps(ppl_results)))[key], key
+    assert json.loads((run_dir / "prompt_weights.json").read_text()) == json.loads(
+        (workdir / "ppl" / "prompt_weights.json").read_text())
 
 
 def test_corrupt_checkpoint_is_named_and_results_kept(ppl_results, workdir):
@@ -182,7 +224,7 @@ def test_corrupt_checkpoint_is_named_and_results_kept(ppl_results, workdir):
     try:
         cfg = load_config([*SMOKE, "method=ppl", f"run_dir={run_dir}"])
         with pytest.raises(CheckpointError, match="stage1_final"):
-            run_experiment(cfg, progress=False)
+            _run(cfg)
     finally:
         (run_dir / "results.keep.json").rename(run_dir / "results.json")
         ck.write_bytes(original)

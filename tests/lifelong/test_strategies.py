@@ -154,3 +154,61 @@ def test_lifelong_learning_rate_applies_to_what_a_new_skill_trains(method):
     s2 = make_strategy(cfg2, S, A, DT, _stats())
     assert {g["lr"] for g in s2.setup_pretrain()} == set(pre.values())  # pre-training unchanged
     assert {g["lr"] for g in s2.setup_stage(1, "grasp_banana", 4)} == {0.0123}
+
+
+def test_er_replays_bounded_buffers_of_the_learned_skills(tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))
+    from demo_synth import write_skill
+
+    from ppl_rl.data import DemoDataset, MultiSkillDataset
+
+    cfg, er = _strategy("er")
+    datasets = []
+    for i, skill in enumerate(["a", "b", "c"]):
+        write_skill(tmp_path, skill, [6] * 5, skill_id=i)
+        datasets.append(DemoDataset(tmp_path, skill, horizon=cfg.policy.horizon,
+                                    n_obs_steps=cfg.policy.n_obs_steps, seed=0))
+    current = datasets[2]
+    assert er.train_data(1, "c", current) is current  # nothing learned yet: nothing to replay
+    er.learned(datasets[:2])
+    assert [r.n_episodes for r in er.replay] == [cfg.baseline.er_episodes_per_skill] * 2
+    assert er.stage_facts() == {"replay_bytes": sum(r.nbytes() for r in er.replay)}
+    assert er.stage_facts()["replay_bytes"] > 0
+    mix = er.train_data(1, "c", current)
+    assert isinstance(mix, MultiSkillDataset) and mix.datasets[0] is current and mix.datasets[1:] == er.replay
+    # Methods without replay keep nothing and train on the current skill only.
+    _, seq = _strategy("sequential")
+    seq.learned(datasets[:2])
+    assert seq.stage_facts() == {} and seq.train_data(1, "c", current) is current
+
+
+def test_pretraining_families_and_strategy_lookup():
+    from ppl_rl.lifelong.pretraining import pretraining_settings
+    from ppl_rl.lifelong.strategies import STRATEGIES, pretraining_kin, strategy_class
+
+    assert pretraining_kin("er") == ["er", "multitask", "sequential", "lora"]
+    assert pretraining_kin("ppl") == ["ppl"] and pretraining_kin("moe") == ["moe"]
+    families = {pretraining_settings({"method": m})["pretraining"] for m in ("multitask", "sequential", "er", "lora")}
+    assert families == {"multitask"}
+    assert pretraining_settings({"method": "gone"})["pretraining"] == "gone"  # a method no longer here
+    assert all(strategy_class(m) is cls for m, cls in STRATEGIES.items())
+    with pytest.raises(ValueError, match="valid: multitask, moe"):
+        strategy_class("ewc")
+
+
+@pytest.mark.parametrize("method", ["multitask", "lora", "ppl", "ppl_text"])
+def test_modes_and_prompt_diagnostics(method):
+    cfg, s = _strategy(method)
+    s.setup_pretrain()
+    batch = _batch(cfg, skill_id=0)
+    if s.uses_prompts:
+        assert s.learn_mode == "scoped" and s.eval_modes() == list(cfg.prompt.modes)
+        assert s.prompt_query_type == ("text" if method == "ppl_text" else cfg.prompt.query)
+        weights = s.prompt_weights(batch)
+        assert weights.shape == (B, s.pool.num_components)
+    else:
+        assert s.learn_mode == "open" and s.eval_modes() == ["open"]
+        assert s.prompt_query_type is None and s.prompt_weights(batch) is None

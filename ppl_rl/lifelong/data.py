@@ -1,0 +1,131 @@
+"""The data of a run: demonstrations on disk, one dataset per skill, normalisation statistics.
+
+Demonstrations are collected once per data setting and shared by every run of a sweep
+(:func:`~ppl_rl.builders.demo_root`), so that every method trains on the same episodes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ppl_rl import keys
+from ppl_rl.config import Config
+
+
+def run_skills(cfg: Config, suite: Any) -> tuple[list[str], list[str]]:
+    """The run's pre-training and lifelong skills: ``data.*_skills``, else the suite's.
+
+    Raises:
+        KeyError: an unknown skill; the message lists the valid ones.
+        ValueError: a skill in both lists.
+    """
+    pretrain = list(cfg.data.pretrain_skills) or list(suite.pretrain_skills)
+    lifelong = list(cfg.data.lifelong_skills) or list(suite.lifelong_skills)
+    for name in pretrain + lifelong:
+        suite.skill(name)  # unknown skill: error listing the valid ones
+    overlap = set(pretrain) & set(lifelong)
+    if overlap:
+        raise ValueError(f"skills {sorted(overlap)} are both pre-training and lifelong skills")
+    return pretrain, lifelong
+
+
+class SkillData:
+    """Demonstrations and datasets of a run's skills.
+
+    Args:
+        cfg: the experiment configuration.
+        root: the demonstration folder (:func:`~ppl_rl.builders.demo_root`).
+        skill_ids: ``{skill: index in the suite}`` of every skill of the run.
+        with_flow: whether datasets carry optical flow (the policy reads it:
+            :meth:`~ppl_rl.lifelong.strategies.Strategy.reads_flow`).
+        progress: show progress bars while collecting.
+
+    The text encoder (:attr:`text`) is loaded by the experiment after construction (it takes
+    seconds) and must be set before the first :meth:`dataset` or :meth:`probe`.
+
+    Example:
+        >>> data = SkillData(cfg, Path("runs/demos/x"), {"grasp_cube": 0}, with_flow=False)  # doctest: +SKIP
+        >>> data.text = make_text_encoder(cfg)  # doctest: +SKIP
+        >>> batch = data.dataset("grasp_cube").sample(16)  # doctest: +SKIP
+    """
+
+    #: Windows per probe batch of :meth:`probe` (the action digests).
+    PROBE_WINDOWS = 8
+
+    def __init__(self, cfg: Config, root: Path, skill_ids: dict[str, int], with_flow: bool,
+                 progress: bool = True) -> None:
+        self.cfg = cfg
+        self.root = Path(root)
+        self.skill_ids = dict(skill_ids)
+        self.with_flow = with_flow
+        self.progress = progress
+        self.text: Any = None
+        self._datasets: dict[str, Any] = {}
+        self._probes: dict[str, Any] = {}
+
+    def ensure_demos(self, episodes: dict[str, int]) -> None:
+        """Collects the demonstrations of every skill of ``{skill: episodes}`` that has none yet.
+
+        Raises:
+            ValueError: a skill's folder holds another number of episodes than asked for.
+        """
+        from ppl_rl.data.collect import collect_demos
+        from ppl_rl.data.storage import read_meta, skill_dir
+
+        cfg = self.cfg
+        for skill, n in episodes.items():
+            folder = skill_dir(self.root, cfg.env.suite, skill)
+            if (folder / "meta.json").exists():
+                meta = read_meta(folder)
+                if int(meta["n_episodes"]) != n:
+                    raise ValueError(f"{folder} holds {meta['n_episodes']} episodes, the config asks for {n}; "
+                                     "point data.root elsewhere or remove the folder")
+                continue
+            collect_demos(suite=cfg.env.suite, skills=[skill], episodes=n, image_size=cfg.env.image_size,
+                          seed=cfg.data.seed, out=self.root, lighting=cfg.env.lighting,
+                          flow_backend=cfg.data.flow_backend, overwrite=False, progress=self.progress)
+
+    def dataset(self, skill: str):
+        """The training dataset of ``skill`` (built once, seeded per skill)."""
+        from ppl_rl.data.dataset import DemoDataset
+
+        if skill not in self._datasets:
+            self._datasets[skill] = DemoDataset(
+                self.root, skill, n_obs_steps=self.cfg.policy.n_obs_steps, horizon=self.cfg.policy.horizon,
+                text_encoder=self.text, suite=self.cfg.env.suite, seed=self.cfg.seed * 7919 + self.skill_ids[skill],
+                with_flow=self.with_flow, action_label=self.cfg.data.action_label,
+            )
+        return self._datasets[skill]
+
+    def probe(self, skill: str):
+        """Fixed demonstration windows of ``skill`` (a seed of their own, whatever the run's seed),
+        on which the action digests are computed; a fresh copy at every call."""
+        if skill not in self._probes:
+            from ppl_rl.data.dataset import DemoDataset
+
+            ds = DemoDataset(self.root, skill, n_obs_steps=self.cfg.policy.n_obs_steps,
+                             horizon=self.cfg.policy.horizon, text_encoder=self.text, suite=self.cfg.env.suite,
+                             seed=12345, verify=False, with_flow=self.with_flow)
+            self._probes[skill] = ds.sample(self.PROBE_WINDOWS)
+        return self._probes[skill].clone()
+
+    def normalization_stats(self, datasets: list, suite: Any) -> dict:
+        """Normalisation statistics of the policy, from the pre-training ``datasets``.
+
+        Actions are bounded by the env's action spec: they are normalised with those bounds (not
+        the pre-training data's range), so that later skills' actions are never out of range.
+        With ``policy.state_bounds=env`` the state is normalised with the scene's ranges
+        (``suite.state_bounds()``, see ``ppl_rl.envs.sim.state_bounds``).
+        """
+        from ppl_rl.data.dataset import compute_stats
+
+        stats = compute_stats(datasets)
+        adim = datasets[0].action_dim
+        stats[keys.ACTION] = dict(stats[keys.ACTION], min=-torch.ones(adim), max=torch.ones(adim))
+        if self.cfg.policy.state_bounds == "env":
+            lo, hi = suite.state_bounds()
+            stats[keys.STATE] = dict(stats[keys.STATE], min=torch.from_numpy(lo), max=torch.from_numpy(hi))
+        return stats
