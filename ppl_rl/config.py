@@ -81,10 +81,12 @@ class PolicyConfig:
     #: ``sample`` by measurement (docs/LEARNING.md): one skill from scratch, batch 64, success
     #: 0.85 against 0.25 for ``epsilon`` after 3000 steps.
     prediction_type: str = "sample"
-    #: Range the state is min-max normalised with: ``env`` (the suite's scene bounds) or ``data``
-    #: (the pre-training demos' range, which maps a dimension constant there, such as the height
-    #: of an object no pre-training skill moves, to 0 for every later skill). See docs/LEARNING.md.
-    state_bounds: str = "env"
+    #: Range the state is min-max normalised with: ``data`` (the pre-training demos' range, which
+    #: maps a dimension constant there, such as the height of an object no pre-training skill
+    #: moves, to 0 for every later skill), ``env`` (the suite's scene bounds: nothing is lost, but
+    #: a coarser scale), or ``data_or_env`` (the demos' range, the scene's where the demos' is
+    #: constant). See docs/LEARNING.md for the probe that chose the default.
+    state_bounds: str = "data_or_env"
     ema_decay: float = 0.995
 
 
@@ -400,7 +402,8 @@ def validate_config(cfg: Config) -> None:
     check_int("policy.num_inference_steps", p.num_inference_steps, 1, p.num_train_timesteps,
               f"policy.num_train_timesteps={p.num_train_timesteps}")
     check_choice("policy.prediction_type", p.prediction_type, ("sample", "epsilon"), what="prediction type")
-    check_choice("policy.state_bounds", p.state_bounds, ("env", "data"), what="state normalisation range")
+    check_choice("policy.state_bounds", p.state_bounds, ("data_or_env", "data", "env"),
+                 what="state normalisation range")
     check_float("policy.ema_decay", p.ema_decay, 0.0, 1.0, hi_open=True)
 
     # --- prompt

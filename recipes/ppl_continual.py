@@ -3,7 +3,7 @@
 Usage::
 
     python recipes/ppl_continual.py                       # PPL, default profile
-    python recipes/ppl_continual.py profile=smoke         # a 3-minute end-to-end check
+    python recipes/ppl_continual.py profile=smoke         # about a minute end to end
     python recipes/ppl_continual.py method=lora run_dir=runs/lora_s0 logger=wandb
 
 Any config field can be overridden as ``key=value`` (see ``ppl_rl/config.py``); run flags:

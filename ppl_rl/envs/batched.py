@@ -17,6 +17,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from collections.abc import Sequence
 
+import mujoco
 import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
@@ -79,11 +80,18 @@ class TabletopBatchEnv(EnvBase):
         self.n_envs = n_envs
         self.render_images = bool(render)
         self.image_size = image_size
+        # The elements render through one renderer (its GL context costs ~40 ms to create, the
+        # rest of an element ~2 ms): their models are copies of one scene, so element i is drawn
+        # by updating the shared scene from its own data, under its own lights.
         self.envs = [
-            TabletopEnv(skill, image_size=image_size, lighting=lighting, render=render, seed=None,
+            TabletopEnv(skill, image_size=image_size, lighting=lighting, render=False, seed=None,
                         device="cpu", n_substeps=n_substeps, suite_name=suite_name)
             for _ in range(n_envs)
         ]
+        self._renderer = None
+        self._lights: np.ndarray | None = None
+        if self.render_images:
+            self._renderer = mujoco.Renderer(self.envs[0].sim.model, image_size, image_size)
         self.state_dim = self.envs[0].state_dim
         self.action_dim = ACTION_DIM
         self._frames = np.zeros((n_envs, image_size, image_size, 3), dtype=np.uint8)
@@ -92,11 +100,12 @@ class TabletopBatchEnv(EnvBase):
         self._success = np.zeros(n_envs, dtype=bool)
         self._truncated = np.zeros(n_envs, dtype=bool)
         self._skill_id = torch.full((n_envs, 1), skill.index, dtype=torch.int64, device=self.device)
-        one = self.envs[0]
+        one = TabletopEnv(skill, image_size=image_size, render=render, device="cpu", suite_name=suite_name)
         self.observation_spec = one.observation_spec.expand(n_envs).to(self.device)
         self.action_spec = one.action_spec.expand(n_envs, ACTION_DIM).to(self.device)
         self.reward_spec = one.reward_spec.expand(n_envs, 1).to(self.device)
         self.done_spec = one.done_spec.expand(n_envs).to(self.device)
+        one.close()
         self._set_seed(seed)
 
     # --- seeding ------------------------------------------------------------------------
@@ -125,8 +134,13 @@ class TabletopBatchEnv(EnvBase):
     def _refresh(self, i: int) -> None:
         env = self.envs[i]
         self._states[i] = env.sim.state()
-        if self.render_images:
-            env.render_into(self._frames[i])
+        if self._renderer is not None:
+            lights = env.lighting(env.step_count)
+            if self._lights is None or not np.array_equal(lights, self._lights):
+                self.envs[0].sim.set_lights(lights)  # the shared renderer draws with model 0's lights
+                self._lights = np.array(lights, copy=True)
+            self._renderer.update_scene(env.sim.data, camera="agentview")
+            self._renderer.render(out=self._frames[i])
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         for i in np.flatnonzero(self._mask(tensordict, "_reset")):
@@ -175,6 +189,9 @@ class TabletopBatchEnv(EnvBase):
         )
 
     def close(self, *, raise_if_closed: bool = True) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         for env in self.envs:
             if not env.is_closed:
                 env.close(raise_if_closed=False)

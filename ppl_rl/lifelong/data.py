@@ -112,20 +112,31 @@ class SkillData:
             self._probes[skill] = ds.sample(self.PROBE_WINDOWS)
         return self._probes[skill].clone()
 
+    #: ``data_or_env``: a demo range narrower than this fraction of the scene's counts as constant.
+    CONSTANT_SPAN = 0.01
+
     def normalization_stats(self, datasets: list, suite: Any) -> dict:
         """Normalisation statistics of the policy, from the pre-training ``datasets``.
 
         Actions are bounded by the env's action spec: they are normalised with those bounds (not
         the pre-training data's range), so that later skills' actions are never out of range.
-        With ``policy.state_bounds=env`` the state is normalised with the scene's ranges
-        (``suite.state_bounds()``, see ``ppl_rl.envs.sim.state_bounds``).
+        The state's range follows ``policy.state_bounds``: ``data``, the pre-training demos' range;
+        ``env``, the scene's ranges (``suite.state_bounds()``, see ``ppl_rl.envs.sim.state_bounds``);
+        ``data_or_env``, the demos' range except where it spans less than
+        :data:`CONSTANT_SPAN` of the scene's, which takes the scene's range (a dimension no
+        pre-training skill moves would otherwise be mapped to a constant for every later skill).
         """
         from ppl_rl.data.dataset import compute_stats
 
         stats = compute_stats(datasets)
         adim = datasets[0].action_dim
         stats[keys.ACTION] = dict(stats[keys.ACTION], min=-torch.ones(adim), max=torch.ones(adim))
-        if self.cfg.policy.state_bounds == "env":
-            lo, hi = suite.state_bounds()
-            stats[keys.STATE] = dict(stats[keys.STATE], min=torch.from_numpy(lo), max=torch.from_numpy(hi))
+        mode = self.cfg.policy.state_bounds
+        if mode in ("env", "data_or_env"):
+            lo, hi = (torch.from_numpy(b) for b in suite.state_bounds())
+            if mode == "data_or_env":
+                d_lo, d_hi = stats[keys.STATE]["min"].float(), stats[keys.STATE]["max"].float()
+                narrow = (d_hi - d_lo) < self.CONSTANT_SPAN * (hi - lo)
+                lo, hi = torch.where(narrow, lo, d_lo), torch.where(narrow, hi, d_hi)
+            stats[keys.STATE] = dict(stats[keys.STATE], min=lo, max=hi)
         return stats

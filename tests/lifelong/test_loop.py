@@ -304,18 +304,21 @@ def test_study_report_from_finished_folders(ppl_results, workdir):
         study_report.main([f"out={workdir / 'report2'}", str(workdir / "nowhere")])
 
 
-def test_state_is_normalised_with_the_scene_bounds(workdir, ppl_results):
+def test_constant_state_dimensions_take_the_scene_range(workdir, ppl_results):
     import torch
 
     from ppl_rl.envs import get_suite
 
     cfg = load_config([*SMOKE, "method=ppl", f"run_dir={workdir / 'ppl'}"])
-    strategy, _ = LifelongExperiment(cfg, progress=False).restore()
-    lo, hi = get_suite("tabletop").state_bounds()
+    assert cfg.policy.state_bounds == "data_or_env"
+    exp = LifelongExperiment(cfg, progress=False)
+    strategy, _ = exp.restore()
+    lo, hi = (torch.from_numpy(b) for b in get_suite("tabletop").state_bounds())
     norm = strategy.policy.normalizer
-    # Dimensions that never move in the smoke pre-training demos (the button, the banana's
-    # height) keep a non-degenerate scale: 2 / (hi - lo) of the scene's range.
-    x = torch.from_numpy((lo + hi) / 2).reshape(1, -1)
-    assert torch.allclose(norm.normalize("state", x), torch.zeros_like(x), atol=1e-5)
-    x_hi = torch.from_numpy(hi).reshape(1, -1)
-    assert torch.allclose(norm.normalize("state", x_hi), torch.ones_like(x_hi), atol=1e-5)
+    # The button (last dimension) never moves in the smoke pre-training demos (grasp_cube,
+    # open_drawer): it takes the scene's range, so the scene's ends map to -1 and 1...
+    ends = torch.stack([lo, hi])
+    assert torch.allclose(norm.normalize("state", ends)[:, -1], torch.tensor([-1.0, 1.0]), atol=1e-5)
+    # ...while the gripper x, which the demos move, keeps the demos' narrower range (the scene's
+    # ends then lie beyond [-1, 1]).
+    assert norm.normalize("state", ends)[:, 0].abs().min() > 1.0
