@@ -33,9 +33,10 @@ METHODS = (
 #: Methods with a lifelong stage (the others are evaluated after pre-training only).
 LIFELONG_METHODS = ("sequential", "er", "lora", "ppl", "ppl_text", "ppl_no_pretrain_prompts")
 PROFILES = ("smoke", "default", "full", "gpu")
-#: Lifelong learning rate per method when ``train.lr_lifelong`` is unset. Measured on the default
-#: profile, seed 0, from the same pre-trained checkpoints, grid {1e-3, 1e-2, 3e-2} for both
-#: (docs/RESULTS.md, section 3): PPL FWT 0.06 / 0.18 / 0.23; LoRA 0.18 / 0.21 / diverged. The PPL
+#: Lifelong learning rate per method when ``train.lr_lifelong`` is unset. Measured on the earlier
+#: default profile (epsilon prediction, batch 32, 600 steps per skill), seed 0, from the same
+#: pre-trained checkpoints, grid {1e-3, 1e-2, 3e-2} for both (docs/RESULTS.md, section 3): PPL FWT
+#: 0.06 / 0.18 / 0.23; LoRA 0.18 / 0.21 / diverged; not searched again for the current recipe. The PPL
 #: ablations use PPL's value so that they differ from it in one thing only. Sequential and ER
 #: fine-tune at ``lr_backbone``.
 LIFELONG_LR: dict[str, float] = {"lora": 1e-2, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2}
@@ -114,9 +115,9 @@ class BaselineConfig:
 
 @dataclass
 class TrainConfig:
-    batch_size: int = 32
-    pretrain_steps: int = 2000
-    lifelong_steps: int = 600
+    batch_size: int = 64
+    pretrain_steps: int = 10000
+    lifelong_steps: int = 2000
     #: 1e-3 rather than DESIGN.md's 1e-4: at the default budget (2000 steps, batch 32) PPL's
     #: mean pre-training success was 0.33 with 1e-3 against 0.08 with 1e-4 (20 episodes per skill).
     lr_backbone: float = 1e-3
@@ -133,7 +134,8 @@ class TrainConfig:
 
 @dataclass
 class EvalConfig:
-    episodes: int = 20
+    #: 50: a single success rate then has a 95% interval about +-0.14 wide (20 gave +-0.2).
+    episodes: int = 50
     seed: int = 100_000
     #: FWT checkpoints per lifelong stage (evaluated on the stage's skill).
     checkpoints_per_stage: int = 2
@@ -168,10 +170,11 @@ class Config:
 
 
 #: Profile overrides, applied over the dataclass defaults (which are the ``default`` profile).
-#: ``default`` is sized to finish in about half an hour on a 2-core CPU: one training step of the
-#: 4-layer, width-128 transformer at batch 64 measured 250-430 ms here, so batch 32, 2000
-#: pre-training and 600 steps per new skill, and FWT checkpoints at half and end of each stage.
-#: ``full`` follows DESIGN.md (batch 64, FWT checkpoints every quarter, 50 episodes).
+#: ``default`` is sized by the learning curves of docs/LEARNING.md to finish in about half an hour on
+#: a 2-core CPU (a training step at batch 64 about 60 ms; batched evaluation): batch 64, 10000
+#: pre-training steps (about 40 passes over each pre-training skill's windows) and 2000 steps per
+#: new skill, FWT checkpoints at half and end of each stage, 50 evaluation episodes per entry.
+#: ``full`` and ``gpu`` keep the same recipe with longer budgets and FWT checkpoints every quarter.
 PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
     "smoke": {
         "env": {"image_size": 32},
