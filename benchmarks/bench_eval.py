@@ -9,13 +9,14 @@ Prints:
     ``SerialEnv`` of N ``TabletopEnv`` and ``TabletopBatchEnv`` (steps of all elements counted),
     per core used (``torch.get_num_threads()``).
 
-The policy is the default profile's PPL policy (4 layers, width 128, text-flow prompt query) with
-its initial weights: evaluation cost does not depend on what the weights are, and episodes then
+The policies are the default profile's PPL policy (4 layers, width 128, text-flow prompt query:
+64 px rendering and DIS flow every step) and multitask diffusion transformer (no images) with
+their initial weights: evaluation cost does not depend on what the weights are, and episodes then
 run to the skill's horizon (the slowest case).
 
 Usage::
 
-    python benchmarks/bench_eval.py [--episodes 20] [--n-envs 20] [--skill grasp_cube] [--method ppl]
+    python benchmarks/bench_eval.py [--episodes 20] [--n-envs 20] [--skill grasp_cube] [--method ppl,multitask]
 """
 
 from __future__ import annotations
@@ -53,25 +54,25 @@ def _policy(method: str, skill: str):
     return cfg, (lambda: strategy.eval_policy(text, skill, 0, mode=mode)), flow
 
 
-def _env_rates(skill: str, n_envs: int, steps: int) -> dict[str, float]:
+def _timed_rollout(env, steps: int) -> tuple[float, float]:
+    """(env steps per wall second, env steps per CPU second of this process)."""
+    env.rollout(2)
+    w0, c0 = time.perf_counter(), time.process_time()
+    td = env.rollout(steps, break_when_any_done=False)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    return td.numel() / wall, td.numel() / cpu
+
+
+def _env_rates(skill: str, n_envs: int, steps: int) -> dict[str, tuple[float, float]]:
     out = {}
     env = make_env(skill=skill, image_size=64)
-    env.rollout(10)
-    t0 = time.perf_counter()
-    td = env.rollout(steps, break_when_any_done=False)
-    out["TabletopEnv.rollout"] = td.numel() / (time.perf_counter() - t0)
+    out["TabletopEnv.rollout"] = _timed_rollout(env, steps)
     env.close()
     serial = SerialEnv(n_envs, lambda: make_env(skill=skill, image_size=64))
-    serial.rollout(2)
-    t0 = time.perf_counter()
-    td = serial.rollout(max(steps // n_envs, 10), break_when_any_done=False)
-    out[f"SerialEnv x{n_envs}"] = td.numel() / (time.perf_counter() - t0)
+    out[f"SerialEnv x{n_envs}"] = _timed_rollout(serial, max(steps // n_envs, 10))
     serial.close()
     batch = make_env(skill=skill, image_size=64, n_envs=n_envs)
-    batch.rollout(2)
-    t0 = time.perf_counter()
-    td = batch.rollout(max(steps // n_envs, 10), break_when_any_done=False)
-    out[f"TabletopBatchEnv x{n_envs}"] = td.numel() / (time.perf_counter() - t0)
+    out[f"TabletopBatchEnv x{n_envs}"] = _timed_rollout(batch, max(steps // n_envs, 10))
     batch.close()
     return out
 
@@ -81,30 +82,32 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--n-envs", type=int, default=20)
     parser.add_argument("--skill", default="grasp_cube")
-    parser.add_argument("--method", default="ppl")
+    parser.add_argument("--method", default="ppl,multitask", help="comma-separated methods")
     parser.add_argument("--env-steps", type=int, default=2000)
     args = parser.parse_args()
 
-    cfg, make_policy, flow = _policy(args.method, args.skill)
-    rows = {}
-    for label, n_envs in (("one at a time", None), (f"batched, N={args.n_envs}", args.n_envs)):
-        env = make_policy_env(cfg, args.skill, with_flow=flow, n_envs=n_envs)
-        res = evaluate_policy(make_policy(), env, args.episodes, seed=0, skill=0, progress=False)
-        env.close()
-        rows[label] = res
-    (l1, r1), (l2, r2) = rows.items()
     threads = torch.get_num_threads()
-    print(f"policy: {args.method}, default profile size; skill {args.skill}; {args.episodes} episodes; "
-          f"{threads} threads")
-    for label, r in rows.items():
-        print(f"  {label:>20}: {r.episodes_per_s:7.2f} episodes/s  ({r.wall_time_s:6.1f} s, "
-              f"{sum(r.episode_lengths)} env steps)")
-    print(f"  ratio batched / one at a time: {r2.episodes_per_s / r1.episodes_per_s:.1f}x")
-    same = r1.successes == r2.successes and r1.action_digests == r2.action_digests
-    print(f"  every episode's success and action digest equal: {same}")
-    print("env steps/s, 64 px rendering, random actions:")
-    for label, rate in _env_rates(args.skill, args.n_envs, args.env_steps).items():
-        print(f"  {label:>24}: {rate:8.0f} steps/s  ({rate / threads:6.0f} per thread)")
+    print(f"skill {args.skill}; {args.episodes} episodes; {threads} torch threads; default-profile policy "
+          "(4 layers, width 128), initial weights")
+    for method in args.method.split(","):
+        cfg, make_policy, flow = _policy(method, args.skill)
+        rows = {}
+        for label, n_envs in (("one at a time", None), (f"batched, N={args.n_envs}", args.n_envs)):
+            # Images only where the policy reads them (the flow of a text-flow query), both ways.
+            env = make_policy_env(cfg, args.skill, with_flow=flow, render=flow, n_envs=n_envs)
+            rows[label] = evaluate_policy(make_policy(), env, args.episodes, seed=0, skill=0, progress=False)
+            env.close()
+        (_, r1), (_, r2) = rows.items()
+        print(f"{method} ({'flow: 64 px rendering + DIS flow' if flow else 'no images'}):")
+        for label, r in rows.items():
+            print(f"  {label:>20}: {r.episodes_per_s:7.2f} episodes/s  ({r.wall_time_s:6.1f} s, "
+                  f"{sum(r.episode_lengths)} env steps)")
+        print(f"  ratio batched / one at a time: {r2.episodes_per_s / r1.episodes_per_s:.1f}x")
+        same = r1.successes == r2.successes and r1.action_digests == r2.action_digests
+        print(f"  every episode's success and action digest equal: {same}")
+    print("env steps with 64 px rendering, random actions (the env loop runs on one core):")
+    for label, (wall, cpu) in _env_rates(args.skill, args.n_envs, args.env_steps).items():
+        print(f"  {label:>24}: {wall:8.0f} steps/s wall, {cpu:8.0f} steps per CPU second")
 
 
 if __name__ == "__main__":
