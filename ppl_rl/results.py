@@ -384,7 +384,7 @@ def validate_results(results: Mapping[str, Any]) -> None:
     """Validates a results dict against :data:`RESULTS_SCHEMA`.
 
     Raises:
-        ImportError: jsonschema is not installed (``pip install ppl_rl[test]``).
+        ImportError: jsonschema is not installed (a dependency of ppl_rl).
         ValueError: the dict does not follow the schema; the message gives the path of the
             offending entry.
     """
@@ -392,7 +392,7 @@ def validate_results(results: Mapping[str, Any]) -> None:
         import jsonschema
     except ImportError as e:
         raise ImportError(
-            "validate_results needs jsonschema: pip install 'ppl_rl[test]' (or jsonschema)"
+            "validate_results needs jsonschema: pip install jsonschema (a dependency of ppl_rl)"
         ) from e
     version = results.get("schema_version") if isinstance(results, Mapping) else None
     if version != RESULTS_SCHEMA_VERSION:
