@@ -68,7 +68,7 @@ def make_policy(**kw) -> DiffusionPolicy:
 
 
 def make_prompt_module(policy: DiffusionPolicy):
-    pool, name = make_pool(policy.config.n_layers, policy.config.embed_dim)
+    pool, name = make_pool(policy.config.n_layers, policy.config.d_model)
     # A linear text -> query map stands in for the motion-aware query network.
     query = TensorDictModule(torch.nn.Linear(DT, DQ), [TEXT_EMBEDDING], [PROMPT_QUERY])
     return TensorDictSequential(query, pool), pool, name
@@ -191,20 +191,20 @@ def main() -> None:
 
     # ---------------------------------------------------------------- parameters per skill
     ft_params = sum(p.numel() for p in plain.parameters())
-    pool_for_count, _ = make_pool(plain.config.n_layers, plain.config.embed_dim)
+    pool_for_count, _ = make_pool(plain.config.n_layers, plain.config.d_model)
     if hasattr(pool_for_count, "expand"):
         pool_for_count.expand(M_NEW)
         pool_for_count.freeze_old()
         ppl_new = pool_for_count.num_trainable_parameters()
     else:
-        per = plain.config.n_layers * LP * plain.config.embed_dim + 2 * DQ
+        per = plain.config.n_layers * LP * plain.config.d_model + 2 * DQ
         ppl_new = M_NEW * per
 
     # ---------------------------------------------------------------- report
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average {load:.1f} on {os.cpu_count()} cores")
     print(
-        f"policy: {ft_params / 1e6:.2f}M parameters, d_model={plain.config.embed_dim}, "
+        f"policy: {ft_params / 1e6:.2f}M parameters, d_model={plain.config.d_model}, "
         f"layers={plain.config.n_layers}, heads={plain.config.n_heads}, horizon=16, "
         f"threads={args.threads}, pool={pool_name} (M={M_PRE}, Lp={LP})"
     )

@@ -1,4 +1,14 @@
-"""Builders shared by the recipes: envs with the policy's transforms, datasets, optimisers."""
+"""Builders shared by the stage loop, the benchmarks and the tests: the policy's env, the text
+encoder, the demo folder, the optimiser.
+
+One builder per artefact, so that training, evaluation and the measurements of ``benchmarks/``
+build it the same way: :func:`make_policy_env` (the skill's env with the transforms a policy
+reads), :func:`make_text_encoder`, :func:`demo_root` (where a run's demonstrations live),
+:func:`make_optimizer` (AdamW and its schedule) and :func:`segment_bounds` (the training segments
+between evaluations). The recipes reach them through :class:`~ppl_rl.lifelong.loop.LifelongExperiment`;
+the datasets are built by :class:`~ppl_rl.lifelong.data.SkillData`, the strategies by
+:func:`~ppl_rl.lifelong.strategies.make_strategy`.
+"""
 
 from __future__ import annotations
 

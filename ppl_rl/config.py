@@ -19,7 +19,8 @@ from typing import Any
 
 from omegaconf import MISSING, OmegaConf  # noqa: F401  (MISSING re-exported for users)
 
-#: Methods of the comparison (DESIGN.md "Methods compared").
+#: Methods of the comparison (Yao et al., CVPR 2025, section 4; one strategy each in
+#: :mod:`ppl_rl.lifelong.strategies`, whose table says what each trains).
 METHODS = (
     "multitask",  # diffusion transformer trained on all pre-training skills
     "moe",  # same, with mixture-of-experts feed-forwards
@@ -30,8 +31,6 @@ METHODS = (
     "ppl_text",  # PPL ablation: text-only prompt query
     "ppl_no_pretrain_prompts",  # PPL ablation: no prompts during pre-training
 )
-#: Methods with a lifelong stage (the others are evaluated after pre-training only).
-LIFELONG_METHODS = ("sequential", "er", "lora", "ppl", "ppl_text", "ppl_no_pretrain_prompts")
 PROFILES = ("smoke", "default", "full", "gpu")
 #: Lifelong learning rate per method when ``train.lr_lifelong`` is unset. Measured on the earlier
 #: default profile (epsilon prediction, batch 32, 600 steps per skill), seed 0, from the same
@@ -40,7 +39,15 @@ PROFILES = ("smoke", "default", "full", "gpu")
 #: ablations use PPL's value so that they differ from it in one thing only. Sequential and ER
 #: fine-tune at ``lr_backbone``.
 LIFELONG_LR: dict[str, float] = {"lora": 1e-2, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2}
-LOGGERS = ("wandb", "csv", "none")
+
+#: Field metadata of a setting that only lifelong stages read (or that names the run): it may
+#: differ between a run and the run whose pre-training it copies (``pretrain_from``). The keys so
+#: marked are :func:`lifelong_only_keys`.
+LIFELONG_ONLY: dict[str, Any] = {"lifelong_only": True}
+#: Field metadata of a ``policy.*`` setting that is not a
+#: :class:`~ppl_rl.modules.actor.DiffusionPolicyConfig` field (the data or the trainer reads it);
+#: every other ``policy.*`` setting is one, under the same name (:func:`policy_module_settings`).
+OUTSIDE_POLICY_MODULE: dict[str, Any] = {"outside_policy_module": True}
 
 
 @dataclass
@@ -55,7 +62,7 @@ class DataConfig:
     #: Folder of demonstrations; ``None`` means ``<run_dir>/../demos`` shared by the runs of a sweep.
     root: str | None = None
     pretrain_episodes: int = 100
-    lifelong_episodes: int = 50
+    lifelong_episodes: int = field(default=50, metadata=LIFELONG_ONLY)
     seed: int = 0
     flow_backend: str = "dis"
     #: Action labels learned: ``executed`` (the expert's noisy executed actions) or ``clean`` (its
@@ -63,11 +70,21 @@ class DataConfig:
     action_label: str = "executed"
     #: Restrict the suite's skills (empty: the suite's split).
     pretrain_skills: list[str] = field(default_factory=list)
-    lifelong_skills: list[str] = field(default_factory=list)
+    lifelong_skills: list[str] = field(default_factory=list, metadata=LIFELONG_ONLY)
 
 
 @dataclass
 class PolicyConfig:
+    """The policy's settings (``policy.*``).
+
+    Each is the :class:`~ppl_rl.modules.actor.DiffusionPolicyConfig` field of the same name, with
+    the same checks (:func:`~ppl_rl.modules.actor.check_policy_settings`), except those marked
+    :data:`OUTSIDE_POLICY_MODULE` (read by the data pipeline or the trainer). The defaults here are
+    the recipe's and win in every run; two differ from the module's own defaults, which serve
+    direct users of :class:`~ppl_rl.modules.actor.DiffusionPolicy` (Diffusion Policy's): ``dropout``
+    (0.0 here, 0.1 there) and ``prediction_type`` (``sample`` here, ``epsilon`` there).
+    """
+
     n_obs_steps: int = 2
     horizon: int = 16
     n_action_steps: int = 8
@@ -75,7 +92,7 @@ class PolicyConfig:
     n_heads: int = 4
     d_model: int = 128
     dropout: float = 0.0
-    use_image: bool = False
+    use_image: bool = field(default=False, metadata=OUTSIDE_POLICY_MODULE)
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
     #: What the denoiser predicts: ``sample`` (the clean action chunk) or ``epsilon`` (the noise).
@@ -87,46 +104,47 @@ class PolicyConfig:
     #: moves, to 0 for every later skill), ``env`` (the suite's scene bounds: nothing is lost, but
     #: a coarser scale), or ``data_or_env`` (the demos' range, the scene's where the demos' is
     #: constant). See docs/LEARNING.md for the probe that chose the default.
-    state_bounds: str = "data_or_env"
-    ema_decay: float = 0.995
+    state_bounds: str = field(default="data_or_env", metadata=OUTSIDE_POLICY_MODULE)
+    ema_decay: float = field(default=0.995, metadata=OUTSIDE_POLICY_MODULE)
 
 
 @dataclass
 class PromptConfig:
     prompt_length: int = 8
     m_pre: int = 20
-    m_new: int = 5
+    m_new: int = field(default=5, metadata=LIFELONG_ONLY)
     query: str = "text_flow"
     query_dim: int = 128
     #: ``scoped``: an old skill uses the components that existed when it was learned; ``open``: all.
-    modes: list[str] = field(default_factory=lambda: ["scoped", "open"])
+    modes: list[str] = field(default_factory=lambda: ["scoped", "open"], metadata=LIFELONG_ONLY)
 
 
 @dataclass
 class BaselineConfig:
-    lora_rank: int = 8
+    lora_rank: int = field(default=8, metadata=LIFELONG_ONLY)
     moe_experts: int = 4
     moe_top_k: int = 2
     #: ER: episodes kept per earlier skill.
-    er_episodes_per_skill: int = 10
+    er_episodes_per_skill: int = field(default=10, metadata=LIFELONG_ONLY)
     #: ER: fraction of each batch drawn from the replay buffers.
-    er_replay_fraction: float = 0.5
+    er_replay_fraction: float = field(default=0.5, metadata=LIFELONG_ONLY)
 
 
 @dataclass
 class TrainConfig:
     batch_size: int = 64
     pretrain_steps: int = 10000
-    lifelong_steps: int = 2000
-    #: 1e-3 rather than DESIGN.md's 1e-4: at the default budget (2000 steps, batch 32) PPL's
-    #: mean pre-training success was 0.33 with 1e-3 against 0.08 with 1e-4 (20 episodes per skill).
+    lifelong_steps: int = field(default=2000, metadata=LIFELONG_ONLY)
+    #: 1e-3 rather than Diffusion Policy's 1e-4 (Chi et al., RSS 2023): at the earlier default budget
+    #: (2000 steps, batch 32) PPL's mean pre-training success was 0.33 with 1e-3 against 0.08 with
+    #: 1e-4 (20 episodes per skill).
     lr_backbone: float = 1e-3
     lr_prompt: float = 1e-3
     #: Learning rate of every parameter a lifelong stage trains (the whole backbone for
     #: ``sequential``/``er``, the new adapter for ``lora``, the new components for PPL), for every
     #: method. ``None``: the method's own, :data:`LIFELONG_LR` (``lr_backbone`` for the others),
     #: resolved by :func:`load_config`.
-    lr_lifelong: float | None = None
+    lr_lifelong: float | None = field(default=None, metadata=LIFELONG_ONLY)
     weight_decay: float = 1e-6
     warmup_steps: int = 100
     grad_clip: float = 1.0
@@ -139,23 +157,23 @@ class EvalConfig:
     seed: int = 100_000
     #: FWT checkpoints per lifelong stage (evaluated on the stage's skill).
     checkpoints_per_stage: int = 2
-    videos: int = 0
+    videos: int = field(default=0, metadata=LIFELONG_ONLY)
     #: Episodes run at once (simulators in one batched env, one policy call per chunk for all of
     #: them). Results do not depend on it (same seeds, same per-episode noise, bit for bit).
-    n_envs: int = 25
+    n_envs: int = field(default=25, metadata=LIFELONG_ONLY)
 
 
 @dataclass
 class Config:
-    method: str = "ppl"
-    profile: str = "default"
-    run_dir: str | None = None
+    method: str = field(default="ppl", metadata=LIFELONG_ONLY)
+    profile: str = field(default="default", metadata=LIFELONG_ONLY)
+    run_dir: str | None = field(default=None, metadata=LIFELONG_ONLY)
     #: A run folder whose finished pre-training this run starts from instead of pre-training
     #: again (a sweep over lifelong settings, or methods that share a pre-training: ``multitask``,
     #: ``sequential``, ``er`` and ``lora``). Every setting that pre-training depends on must match.
-    pretrain_from: str | None = None
-    logger: str = "none"
-    wandb_mode: str = "offline"
+    pretrain_from: str | None = field(default=None, metadata=LIFELONG_ONLY)
+    logger: str = field(default="none", metadata=LIFELONG_ONLY)
+    wandb_mode: str = field(default="offline", metadata=LIFELONG_ONLY)
     device: str = "cpu"
     seed: int = 0
     text_encoder: str = "auto"
@@ -331,6 +349,41 @@ def _check_device(device: str) -> None:
         raise config_error("device", device, f"unsupported device type; {valid}")
 
 
+def check_env_config(e: Any, prefix: str = "env.") -> None:
+    """Checks the env settings (those of :class:`EnvConfig`) of a run or of a demo collection.
+
+    Args:
+        e: an :class:`EnvConfig`, or settings with its fields (``recipes/collect_demos.py``).
+        prefix: how the keys are written on the command line (``"env."`` in a run).
+
+    Raises:
+        ConfigError: the first invalid setting.
+    """
+    from ppl_rl.envs import list_suites, valid_lighting
+
+    check_choice(f"{prefix}suite", e.suite, list_suites())
+    # 8: the smallest image the tabletop renderer and the flow backends accept.
+    check_int(f"{prefix}image_size", e.image_size, 8)
+    check_choice(f"{prefix}lighting", e.lighting, valid_lighting())
+
+
+def check_demo_settings(d: Any, prefix: str = "data.") -> None:
+    """Checks the :class:`DataConfig` settings a demo collection shares with a run: its seed and
+    its flow backend.
+
+    Args:
+        d: a :class:`DataConfig`, or settings with those fields (``recipes/collect_demos.py``).
+        prefix: how the keys are written on the command line (``"data."`` in a run).
+
+    Raises:
+        ConfigError: the first invalid setting.
+    """
+    from ppl_rl.modules.flow import FLOW_BACKENDS
+
+    check_int(f"{prefix}seed", d.seed, 0)
+    check_choice(f"{prefix}flow_backend", d.flow_backend, FLOW_BACKENDS, what="flow backend")
+
+
 def validate_config(cfg: Config) -> None:
     """Checks every setting of ``cfg``: choices, ranges, consistency, and what this machine offers.
 
@@ -346,16 +399,20 @@ def validate_config(cfg: Config) -> None:
     Example:
         >>> validate_config(load_config(["profile=smoke"]))
     """
+    # Each list of valid values comes from the module that acts on the value; they are imported
+    # here, not at the top, because this module is imported by everything and they are not light.
     from ppl_rl.data.dataset import ACTION_LABELS
-    from ppl_rl.envs import get_suite, list_suites, valid_lighting
-    from ppl_rl.loggers import _WANDB_MODES
-    from ppl_rl.modules.flow import FLOW_BACKENDS
+    from ppl_rl.envs import get_suite
+    from ppl_rl.loggers import LOGGER_KINDS, _WANDB_MODES
+    from ppl_rl.modules.actor import check_policy_settings
+    from ppl_rl.modules.prompt_pool import POOL_MODES
+    from ppl_rl.modules.query import QUERY_TYPES
     from ppl_rl.modules.text import TEXT_ENCODERS
 
     # --- names
     check_choice("method", cfg.method, METHODS)
     check_choice("profile", cfg.profile, PROFILES)
-    check_choice("logger", cfg.logger, LOGGERS)
+    check_choice("logger", cfg.logger, LOGGER_KINDS)
     check_choice("wandb_mode", cfg.wandb_mode, (*_WANDB_MODES, "dryrun"), what="wandb mode")
     check_choice("text_encoder", cfg.text_encoder, TEXT_ENCODERS, what="text encoder")
     check_int("seed", cfg.seed, 0)
@@ -364,17 +421,13 @@ def validate_config(cfg: Config) -> None:
 
     # --- env
     e = cfg.env
-    check_choice("env.suite", e.suite, list_suites())
-    # 8: the smallest image the tabletop renderer and the flow backends accept.
-    check_int("env.image_size", e.image_size, 8)
-    check_choice("env.lighting", e.lighting, valid_lighting())
+    check_env_config(e)
 
     # --- data
     d = cfg.data
     check_int("data.pretrain_episodes", d.pretrain_episodes, 1)
     check_int("data.lifelong_episodes", d.lifelong_episodes, 1)
-    check_int("data.seed", d.seed, 0)
-    check_choice("data.flow_backend", d.flow_backend, FLOW_BACKENDS, what="flow backend")
+    check_demo_settings(d)
     check_choice("data.action_label", d.action_label, list(ACTION_LABELS), what="action label")
     suite = get_suite(e.suite)
     check_skills("data.pretrain_skills", suite, list(d.pretrain_skills))
@@ -390,21 +443,9 @@ def validate_config(cfg: Config) -> None:
         raise config_error("data.pretrain_skills", pre,
                            f"skills {overlap} are also lifelong skills of the suite")
 
-    # --- policy
+    # --- policy: the module's own checks, then the settings the data and the trainer read
     p = cfg.policy
-    check_int("policy.n_obs_steps", p.n_obs_steps, 1)
-    check_int("policy.horizon", p.horizon, 1)
-    check_int("policy.n_action_steps", p.n_action_steps, 1, p.horizon, f"policy.horizon={p.horizon}")
-    check_int("policy.n_layers", p.n_layers, 1)
-    check_int("policy.n_heads", p.n_heads, 1)
-    check_int("policy.d_model", p.d_model, 1)
-    if p.d_model % p.n_heads:
-        raise config_error("policy.d_model", p.d_model, f"must be divisible by policy.n_heads={p.n_heads}")
-    check_float("policy.dropout", p.dropout, 0.0, 1.0, hi_open=True)
-    check_int("policy.num_train_timesteps", p.num_train_timesteps, 1)
-    check_int("policy.num_inference_steps", p.num_inference_steps, 1, p.num_train_timesteps,
-              f"policy.num_train_timesteps={p.num_train_timesteps}")
-    check_choice("policy.prediction_type", p.prediction_type, ("sample", "epsilon"), what="prediction type")
+    check_policy_settings(p, prefix="policy.")
     check_choice("policy.state_bounds", p.state_bounds, ("data_or_env", "data", "env"),
                  what="state normalisation range")
     check_float("policy.ema_decay", p.ema_decay, 0.0, 1.0, hi_open=True)
@@ -416,13 +457,14 @@ def validate_config(cfg: Config) -> None:
                            "must be an even integer >= 2 (key and value halves)")
     check_int("prompt.m_pre", q.m_pre, 1)
     check_int("prompt.m_new", q.m_new, 1)
-    check_choice("prompt.query", q.query, ("text_flow", "text"))
+    check_choice("prompt.query", q.query, QUERY_TYPES)
     check_int("prompt.query_dim", q.query_dim, 1)
+    modes = ", ".join(POOL_MODES)
     if not q.modes:
-        raise config_error("prompt.modes", q.modes, "must name at least one of scoped, open")
+        raise config_error("prompt.modes", q.modes, f"must name at least one of {modes}")
     for mode in q.modes:
-        if mode not in ("scoped", "open"):
-            raise config_error("prompt.modes", q.modes, f"unknown mode {mode!r}; valid: scoped, open")
+        if mode not in POOL_MODES:
+            raise config_error("prompt.modes", q.modes, f"unknown mode {mode!r}; valid: {modes}")
 
     # --- baselines
     b = cfg.baseline
@@ -453,6 +495,44 @@ def validate_config(cfg: Config) -> None:
     check_int("eval.checkpoints_per_stage", v.checkpoints_per_stage, 1)
     check_int("eval.videos", v.videos, 0, v.episodes, f"eval.episodes={v.episodes}")
     check_int("eval.n_envs", v.n_envs, 1)
+
+
+def lifelong_only_keys(cls: type = Config, prefix: str = "") -> tuple[str, ...]:
+    """The dotted keys of the settings marked :data:`LIFELONG_ONLY`, in declaration order.
+
+    Args:
+        cls: the config dataclass to walk (its nested config dataclasses included).
+        prefix: prepended to every key (used by the recursion).
+
+    Example:
+        >>> keys = lifelong_only_keys()
+        >>> "train.lifelong_steps" in keys, "train.pretrain_steps" in keys
+        (True, False)
+    """
+    keys: list[str] = []
+    for f in dataclasses.fields(cls):
+        if f.metadata.get("lifelong_only"):
+            keys.append(prefix + f.name)
+        elif dataclasses.is_dataclass(f.default_factory):
+            keys += lifelong_only_keys(f.default_factory, f"{prefix}{f.name}.")
+    return tuple(keys)
+
+
+def policy_module_settings(policy: PolicyConfig) -> dict[str, Any]:
+    """The ``policy.*`` settings that are :class:`~ppl_rl.modules.actor.DiffusionPolicyConfig`
+    fields, by name (all but those marked :data:`OUTSIDE_POLICY_MODULE`).
+
+    ``DiffusionPolicyConfig(state_dim=..., action_dim=..., text_dim=..., **policy_module_settings(p))``
+    builds the run's policy config; a ``policy.*`` setting that is neither marked nor a module
+    field is a ``TypeError`` there, not silently dropped.
+
+    Example:
+        >>> settings = policy_module_settings(load_config(["profile=smoke"]).policy)
+        >>> settings["d_model"], "ema_decay" in settings
+        (64, False)
+    """
+    return {f.name: getattr(policy, f.name) for f in dataclasses.fields(PolicyConfig)
+            if not f.metadata.get("outside_policy_module")}
 
 
 def _override_key(item: str) -> str:

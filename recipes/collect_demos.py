@@ -8,7 +8,8 @@ Usage (``key=value`` overrides, OmegaConf syntax)::
     python recipes/collect_demos.py skills=lifelong episodes=50 overwrite=true
 
 Each skill lands in ``<out>/<suite>/<skill>/`` (``meta.json`` + ``storage/``); a per-skill summary
-is printed at the end.
+is printed at the end. ``suite``, ``image_size``, ``lighting``, ``seed`` and ``flow_backend`` are a
+run's ``env.*`` and ``data.*`` settings of the same names: same defaults, same checks.
 """
 
 from __future__ import annotations
@@ -23,23 +24,26 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
+from ppl_rl.config import DataConfig, EnvConfig
 from ppl_rl.data import collect_demos
 
 
 @dataclass
-class CollectConfig:
-    """Settings of a demo collection (every field can be overridden as ``key=value``)."""
+class CollectConfig(EnvConfig):
+    """Settings of a demo collection (every field can be overridden as ``key=value``).
 
-    suite: str = "tabletop"
+    The env settings (``suite``, ``image_size``, ``lighting``) are :class:`~ppl_rl.config.EnvConfig`'s;
+    ``seed`` and ``flow_backend`` are :class:`~ppl_rl.config.DataConfig`'s (their defaults are read
+    from it), so that the two cannot drift apart.
+    """
+
     #: a list of skill names, or "all", "pretrain", "lifelong"
     skills: Any = "all"
     episodes: int = 100
-    image_size: int = 64
-    seed: int = 0
+    seed: int = DataConfig.seed
     out: str = "runs/demos"
-    lighting: str = "warm"
     overwrite: bool = False
-    flow_backend: str = "dis"
+    flow_backend: str = DataConfig.flow_backend
     max_attempts_factor: float = 3.0
     progress: bool = True
     threads: int = 1
@@ -55,19 +59,15 @@ def validate(cfg: CollectConfig, skills: str | list[str]) -> None:
     Raises:
         ConfigError: the first invalid setting, or an existing demo folder without ``overwrite``.
     """
-    from ppl_rl.config import check_choice, check_float, check_int, config_error
+    from ppl_rl.config import check_demo_settings, check_env_config, check_float, check_int, config_error
     from ppl_rl.data.collect import resolve_skills
     from ppl_rl.data.storage import check_target, skill_dir
-    from ppl_rl.envs import get_suite, list_suites, valid_lighting
-    from ppl_rl.modules.flow import FLOW_BACKENDS
+    from ppl_rl.envs import get_suite
     from ppl_rl.preflight import check_folder
 
-    check_choice("suite", cfg.suite, list_suites())
+    check_env_config(cfg, prefix="")  # a run's env.* checks, on the same keys without "env."
     check_int("episodes", cfg.episodes, 1)
-    check_int("image_size", cfg.image_size, 8)
-    check_int("seed", cfg.seed, 0)
-    check_choice("lighting", cfg.lighting, valid_lighting())
-    check_choice("flow_backend", cfg.flow_backend, FLOW_BACKENDS, what="flow backend")
+    check_demo_settings(cfg, prefix="")  # a run's data.seed and data.flow_backend checks
     check_float("max_attempts_factor", cfg.max_attempts_factor, 1.0)
     check_int("threads", cfg.threads, 1)
     try:

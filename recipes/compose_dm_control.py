@@ -68,7 +68,7 @@ def make_agent(env: TransformedEnv, instruction: str, stats: dict):
     pool = PrimitivePromptPool(4, n_layers=2, prompt_length=4, embed_dim=D, query_dim=16)
     policy = DiffusionPolicy(state_dim=env.observation_spec[keys.STATE].shape[-1],
                              action_dim=env.action_spec.shape[-1], text_dim=text.embed_dim, n_obs_steps=N_OBS,
-                             horizon=HORIZON, n_action_steps=4, embed_dim=D, n_layers=2, n_heads=2,
+                             horizon=HORIZON, n_action_steps=4, d_model=D, n_layers=2, n_heads=2,
                              num_inference_steps=4)
     policy.set_normalization_stats(stats)
     prompt = TensorDictSequential(query, pool)  # reads TEXT_EMBEDDING and FLOW, writes PROMPT

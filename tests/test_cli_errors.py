@@ -121,6 +121,23 @@ def test_collect_demos_refuses_an_unknown_skill_before_collecting(tmp_path, monk
     assert line == "error: episodes=0: must be an integer >= 1"
 
 
+def test_collect_demos_settings_are_a_runs_env_and_data_settings(tmp_path, monkeypatch, capsys):
+    from ppl_rl.config import DataConfig, EnvConfig
+
+    recipe = _recipe("collect_demos", monkeypatch)
+    defaults = recipe.CollectConfig()
+    assert all(getattr(defaults, f) == getattr(EnvConfig(), f) for f in ("suite", "image_size", "lighting"))
+    assert (defaults.seed, defaults.flow_backend) == (DataConfig().seed, DataConfig().flow_backend)
+    # A run's checks, on the recipe's own (unprefixed) keys.
+    out = f"out={tmp_path / 'd'}"
+    line = _exit_line(recipe.main, ["image_size=4", out], capsys)
+    assert line == "error: image_size=4: must be an integer >= 8"
+    assert _exit_line(recipe.main, ["flow_backend=sift", out], capsys) == (
+        "error: flow_backend=sift: unknown flow backend; valid: dis, farneback, raft")
+    assert _exit_line(recipe.main, ["seed=-1", out], capsys) == "error: seed=-1: must be an integer >= 0"
+    assert not (tmp_path / "d").exists()
+
+
 def test_eval_lighting_refuses_a_missing_run_without_creating_it(tmp_path, monkeypatch, capsys):
     recipe = _recipe("eval_lighting", monkeypatch)
     line = _exit_line(recipe.main, [*SMOKE, f"run_dir={tmp_path / 'r'}"], capsys)

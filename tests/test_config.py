@@ -1,6 +1,11 @@
-"""Configuration: resolved defaults."""
+"""Configuration: resolved defaults, the settings marked in the dataclasses, the policy mapping."""
 
-from ppl_rl.config import load_config
+import dataclasses
+
+import pytest
+
+from ppl_rl.config import ConfigError, PolicyConfig, lifelong_only_keys, load_config, policy_module_settings
+
 
 def test_lifelong_learning_rate_resolves_to_the_method_default():
     from ppl_rl.config import LIFELONG_LR
@@ -8,3 +13,53 @@ def test_lifelong_learning_rate_resolves_to_the_method_default():
     assert load_config(["method=ppl"]).train.lr_lifelong == LIFELONG_LR["ppl"]
     assert load_config(["method=sequential"]).train.lr_lifelong == load_config([]).train.lr_backbone
     assert load_config(["method=lora", "train.lr_lifelong=0.005"]).train.lr_lifelong == 0.005
+
+
+def test_lifelong_only_keys_are_the_marked_fields():
+    from ppl_rl.lifelong.pretraining import LIFELONG_ONLY_KEYS
+
+    # The tuple pretraining.py kept by hand before the fields were marked: the same set.
+    by_hand = (
+        "method", "profile", "run_dir", "pretrain_from", "logger", "wandb_mode",
+        "data.lifelong_episodes", "data.lifelong_skills",
+        "prompt.m_new", "prompt.modes",
+        "baseline.lora_rank", "baseline.er_episodes_per_skill", "baseline.er_replay_fraction",
+        "train.lifelong_steps", "train.lr_lifelong",
+        "eval.videos", "eval.n_envs",
+    )
+    assert set(LIFELONG_ONLY_KEYS) == set(lifelong_only_keys()) == set(by_hand)
+    assert len(LIFELONG_ONLY_KEYS) == len(by_hand)
+
+
+def test_policy_settings_are_the_module_fields_of_the_same_name():
+    from ppl_rl.modules.actor import DiffusionPolicyConfig
+
+    module_fields = {f.name for f in dataclasses.fields(DiffusionPolicyConfig)}
+    outside = {f.name for f in dataclasses.fields(PolicyConfig) if f.metadata.get("outside_policy_module")}
+    assert outside == {"use_image", "state_bounds", "ema_decay"}
+    cfg = load_config(["profile=smoke", "policy.dropout=0.25"])
+    settings = policy_module_settings(cfg.policy)
+    assert set(settings) == {f.name for f in dataclasses.fields(PolicyConfig)} - outside
+    assert set(settings) <= module_fields
+    built = DiffusionPolicyConfig(state_dim=3, action_dim=2, **settings)
+    assert all(getattr(built, k) == getattr(cfg.policy, k) for k in settings)
+    assert built.d_model == 64 and built.dropout == 0.25
+
+
+@pytest.mark.parametrize(("override", "module", "name"), [
+    ("logger=tensorboard", "ppl_rl.loggers", "LOGGER_KINDS"),
+    ("prompt.query=flow", "ppl_rl.modules.query", "QUERY_TYPES"),
+    ("prompt.modes=[closed]", "ppl_rl.modules.prompt_pool", "POOL_MODES"),
+    ("policy.prediction_type=v", "ppl_rl.modules.actor", "PREDICTION_TYPES"),
+])
+def test_valid_values_are_those_of_the_owning_module(override, module, name, monkeypatch):
+    import importlib
+
+    owner = importlib.import_module(module)
+    valid = getattr(owner, name)
+    with pytest.raises(ConfigError, match=", ".join(valid) + "$"):
+        load_config(["profile=smoke", override])
+    # The list is read from the owner, not copied: a value the owner adds becomes valid.
+    key, _, value = override.partition("=")
+    monkeypatch.setattr(owner, name, (*valid, value.strip("[]")))
+    assert load_config(["profile=smoke", override])

@@ -5,7 +5,7 @@ from __future__ import annotations
 from ppl_rl.data.collect import (
     CollectionSummary,
     collect_demos,
-    episode_seeds,
+    demo_episode_seeds,
     flow_of_episode,
     resolve_skills,
 )
@@ -14,7 +14,6 @@ from ppl_rl.data.dataset import (
     MultiSkillDataset,
     compute_stats,
     make_replay_subset,
-    stats_to_dict,
 )
 from ppl_rl.data.storage import (
     FORMAT_VERSION,
@@ -35,7 +34,7 @@ __all__ = [
     "MultiSkillDataset",
     "collect_demos",
     "compute_stats",
-    "episode_seeds",
+    "demo_episode_seeds",
     "file_checksums",
     "flow_of_episode",
     "make_replay_subset",
@@ -43,5 +42,4 @@ __all__ = [
     "read_meta",
     "resolve_skills",
     "skill_dir",
-    "stats_to_dict",
 ]

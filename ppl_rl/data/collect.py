@@ -64,8 +64,8 @@ def resolve_skills(suite, skills: str | Sequence[str]) -> list[str]:
     return names
 
 
-def episode_seeds(seed: int, skill_index: int, n: int) -> list[int]:
-    """Per-attempt seeds of one skill: independent streams for every ``(seed, skill)`` pair.
+def demo_episode_seeds(seed: int, skill_index: int, n: int) -> list[int]:
+    """Per-attempt seeds of one skill's demonstrations: an independent stream per ``(seed, skill)``.
 
     Attempt ``i`` always gets the same seed, whatever happened in the attempts before it, so a
     collection with more episodes extends (rather than reshuffles) a smaller one.
@@ -114,7 +114,7 @@ def collect_demos(
     """Run the scripted expert of every skill and store its successful episodes.
 
     Each attempt ``i`` of skill ``k`` resets the env and the expert with
-    ``episode_seeds(seed, k.index, ...)[i]``; failed episodes are dropped (their count sets the
+    ``demo_episode_seeds(seed, k.index, ...)[i]``; failed episodes are dropped (their count sets the
     reported expert success rate). Optical flow is computed once here (previous frame to this
     frame, zeros at the first step) and stored as float16. Every skill folder is written
     atomically by :class:`~ppl_rl.data.storage.DemoWriter`.
@@ -157,7 +157,7 @@ def collect_demos(
         t0 = time.perf_counter()
         env = make_env(suite=suite, skill=name, image_size=image_size, lighting=lighting, render=True)
         max_attempts = int(np.ceil(episodes * max_attempts_factor))
-        seeds = episode_seeds(seed, spec.index, max_attempts)
+        seeds = demo_episode_seeds(seed, spec.index, max_attempts)
         path = skill_dir(out, suite, name)
         kept_seeds, attempts = [], 0
         bar = tqdm(total=episodes, desc=f"{name}", unit="ep", disable=not progress, leave=False)

@@ -513,18 +513,10 @@ def make_replay_subset(dataset: DemoDataset, max_episodes: int, seed: int = 0) -
     )
 
 
-def stats_to_dict(stats: dict) -> dict[str, dict[str, list[float]]]:
-    """Statistics with string keys and lists, for ``json``/checkpoint metadata."""
-    def name(k):
-        return "/".join(k) if isinstance(k, tuple) else str(k)
-    return {name(k): {s: v.tolist() for s, v in d.items()} for k, d in stats.items()}
-
-
 __all__ = [
     "DemoDataset",
     "DemoDatasetError",
     "MultiSkillDataset",
     "compute_stats",
     "make_replay_subset",
-    "stats_to_dict",
 ]

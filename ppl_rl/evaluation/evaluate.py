@@ -37,6 +37,7 @@ from tqdm.auto import tqdm
 
 from ppl_rl import keys
 from ppl_rl.evaluation.video import write_video
+from ppl_rl.seeds import EVAL_STREAM
 
 __all__ = [
     "EpisodeSeeder",
@@ -49,8 +50,6 @@ __all__ = [
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
-#: Domain-separation constant of the evaluation seed stream (ASCII "EVAL").
-EVAL_STREAM = 0x4556414C
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -99,7 +98,7 @@ def episode_seeds(seed: int, skill: int | str, n_episodes: int) -> list[int]:
     Episode ``e`` gets ``SeedSequence([EVAL_STREAM, seed, skill, e]).generate_state(1)[0]`` (a
     32-bit seed): the list for ``n`` episodes is a prefix of the list for ``n + 1``, and seeds of
     different skills and evaluation seeds are unrelated. ``EVAL_STREAM`` separates these seeds
-    from the demonstration-collection seeds (``ppl_rl.data.episode_seeds``), so evaluation never
+    from the demonstration-collection seeds (``ppl_rl.data.demo_episode_seeds``), so evaluation never
     replays the initial states of the training demos, even with the same ``seed``.
 
     Args:

@@ -13,6 +13,7 @@ import torch
 
 from ppl_rl import keys
 from ppl_rl.config import Config
+from ppl_rl.seeds import DATASET_SEED_FACTOR, PROBE_SEED
 
 
 def run_skills(cfg: Config, suite: Any) -> tuple[list[str], list[str]]:
@@ -95,7 +96,8 @@ class SkillData:
         if skill not in self._datasets:
             self._datasets[skill] = DemoDataset(
                 self.root, skill, n_obs_steps=self.cfg.policy.n_obs_steps, horizon=self.cfg.policy.horizon,
-                text_encoder=self.text, suite=self.cfg.env.suite, seed=self.cfg.seed * 7919 + self.skill_ids[skill],
+                text_encoder=self.text, suite=self.cfg.env.suite,
+                seed=self.cfg.seed * DATASET_SEED_FACTOR + self.skill_ids[skill],
                 with_flow=self.with_flow, action_label=self.cfg.data.action_label,
             )
         return self._datasets[skill]
@@ -108,7 +110,7 @@ class SkillData:
 
             ds = DemoDataset(self.root, skill, n_obs_steps=self.cfg.policy.n_obs_steps,
                              horizon=self.cfg.policy.horizon, text_encoder=self.text, suite=self.cfg.env.suite,
-                             seed=12345, verify=False, with_flow=self.with_flow)
+                             seed=PROBE_SEED, verify=False, with_flow=self.with_flow)
             self._probes[skill] = ds.sample(self.PROBE_WINDOWS)
         return self._probes[skill].clone()
 

@@ -31,6 +31,7 @@ from ppl_rl.lifelong.evaluator import StageEvaluator
 from ppl_rl.lifelong.pretraining import copy_pretraining
 from ppl_rl.lifelong.strategies import Strategy, make_strategy, strategy_class
 from ppl_rl.lifelong.trainer import PhaseTrainer
+from ppl_rl.seeds import PHASE_SEED_FACTOR, PHASE_SEED_STEP
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +42,7 @@ def phase_seed(seed: int, phase: int, salt: int = 0) -> int:
     Reseeding at every phase boundary makes each phase independent of how the previous ones were
     computed (in this process, or loaded from a checkpoint by a resumed run).
     """
-    return (seed * 1_000_003 + phase * 7_919 + salt) % (2**63)
+    return (seed * PHASE_SEED_FACTOR + phase * PHASE_SEED_STEP + salt) % (2**63)
 
 
 def default_run_dir(cfg: Config) -> Path:

@@ -12,21 +12,16 @@ import json
 import logging
 from pathlib import Path
 
+from ppl_rl.config import lifelong_only_keys
 from ppl_rl.lifelong.strategies import STRATEGIES
 from ppl_rl.rundir import CONFIG_FILE, RunDir, config_diff, flatten_config
 
 log = logging.getLogger(__name__)
 
 #: Settings that only lifelong stages read (or that name the run): they may differ between a
-#: run and the run whose pre-training it copies (``pretrain_from``).
-LIFELONG_ONLY_KEYS = (
-    "method", "profile", "run_dir", "pretrain_from", "logger", "wandb_mode",
-    "data.lifelong_episodes", "data.lifelong_skills",
-    "prompt.m_new", "prompt.modes",
-    "baseline.lora_rank", "baseline.er_episodes_per_skill", "baseline.er_replay_fraction",
-    "train.lifelong_steps", "train.lr_lifelong",
-    "eval.videos", "eval.n_envs",
-)
+#: run and the run whose pre-training it copies (``pretrain_from``). Marked where they are
+#: declared (:data:`ppl_rl.config.LIFELONG_ONLY`).
+LIFELONG_ONLY_KEYS = lifelong_only_keys()
 
 
 def pretraining_settings(config: dict) -> dict:

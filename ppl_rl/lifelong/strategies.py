@@ -32,12 +32,13 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
 from ppl_rl import keys
-from ppl_rl.config import LIFELONG_LR, METHODS, Config
+from ppl_rl.config import LIFELONG_LR, METHODS, Config, policy_module_settings
 from ppl_rl.modules.actor import DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
 from ppl_rl.modules.lora import TaskLoRA
 from ppl_rl.modules.prompt_pool import PrimitivePromptPool
 from ppl_rl.modules.query import MotionAwareQuery
 from ppl_rl.objectives.diffusion import DiffusionLoss
+from ppl_rl.seeds import REPLAY_SEED_FACTOR
 
 ParamGroups = list[dict[str, Any]]
 
@@ -68,25 +69,15 @@ class Strategy:
 
     def __init__(self, cfg: Config, state_dim: int, action_dim: int, text_dim: int, stats: dict) -> None:
         self.cfg = cfg
-        p = cfg.policy
         self.policy = DiffusionPolicy(
             DiffusionPolicyConfig(
                 state_dim=state_dim,
                 action_dim=action_dim,
                 text_dim=text_dim,
-                n_obs_steps=p.n_obs_steps,
-                horizon=p.horizon,
-                n_action_steps=p.n_action_steps,
-                embed_dim=p.d_model,
-                n_layers=p.n_layers,
-                n_heads=p.n_heads,
-                dropout=p.dropout,
                 ffn=self.ffn,
                 n_experts=cfg.baseline.moe_experts,
                 moe_top_k=cfg.baseline.moe_top_k,
-                num_train_timesteps=p.num_train_timesteps,
-                num_inference_steps=p.num_inference_steps,
-                prediction_type=p.prediction_type,
+                **policy_module_settings(cfg.policy),
             )
         )
         self.policy.set_normalization_stats(stats)
@@ -260,7 +251,7 @@ class ERStrategy(SequentialStrategy):
         frac = self.cfg.baseline.er_replay_fraction
         weights = [1.0 - frac] + [frac / len(earlier)] * len(earlier)
         return MultiSkillDataset.from_datasets([current, *earlier], weights=weights,
-                                               seed=self.cfg.seed * 1000 + stage)
+                                               seed=self.cfg.seed * REPLAY_SEED_FACTOR + stage)
 
 
 class LoRAStrategy(Strategy):

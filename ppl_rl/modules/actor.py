@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -26,19 +27,67 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
+from ppl_rl.config import ConfigError, check_choice, check_float, check_int, config_error
 from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
 from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
 from ppl_rl.modules.transformer import PromptDiT
 
-__all__ = ["EMA", "DiffusionActor", "DiffusionPolicy", "DiffusionPolicyConfig"]
+__all__ = ["EMA", "PREDICTION_TYPES", "DiffusionActor", "DiffusionPolicy", "DiffusionPolicyConfig",
+           "check_policy_settings"]
 
 IS_INIT = "is_init"  # written by torchrl.envs.InitTracker
+
+#: What the denoiser may predict: the clean action chunk or the noise (diffusers' names).
+PREDICTION_TYPES = ("sample", "epsilon")
+FFN_TYPES = ("mlp", "moe")
+STATE_NORMS = ("min_max", "mean_std")
+
+
+def check_policy_settings(c: Any, prefix: str = "") -> None:
+    """Checks the policy settings an experiment sets (``policy.*``): the one copy of these checks.
+
+    Run by :class:`DiffusionPolicyConfig` on itself and by :func:`ppl_rl.config.validate_config`
+    on the experiment's ``policy`` settings, which are the same fields under the same names.
+
+    Args:
+        c: a :class:`DiffusionPolicyConfig` or a :class:`ppl_rl.config.PolicyConfig`.
+        prefix: how the keys are named in the message (``"policy."`` on the command line).
+
+    Raises:
+        ConfigError: the first invalid setting, as ``key=value: what is valid``.
+
+    Example:
+        >>> check_policy_settings(DiffusionPolicyConfig(state_dim=2, action_dim=2))
+    """
+    check_int(f"{prefix}n_obs_steps", c.n_obs_steps, 1)
+    check_int(f"{prefix}horizon", c.horizon, 1)
+    check_int(f"{prefix}n_action_steps", c.n_action_steps, 1, c.horizon, f"{prefix}horizon={c.horizon}")
+    check_int(f"{prefix}n_layers", c.n_layers, 1)
+    check_int(f"{prefix}n_heads", c.n_heads, 1)
+    check_int(f"{prefix}d_model", c.d_model, 1)
+    if c.d_model % c.n_heads:
+        raise config_error(f"{prefix}d_model", c.d_model, f"must be divisible by {prefix}n_heads={c.n_heads}")
+    check_float(f"{prefix}dropout", c.dropout, 0.0, 1.0, hi_open=True)
+    check_int(f"{prefix}num_train_timesteps", c.num_train_timesteps, 1)
+    check_int(f"{prefix}num_inference_steps", c.num_inference_steps, 1, c.num_train_timesteps,
+              f"{prefix}num_train_timesteps={c.num_train_timesteps}")
+    check_choice(f"{prefix}prediction_type", c.prediction_type, PREDICTION_TYPES, what="prediction type")
 
 
 @dataclass
 class DiffusionPolicyConfig:
-    """Settings of :class:`DiffusionPolicy` (CPU profile defaults of DESIGN.md).
+    """Settings of :class:`DiffusionPolicy`.
+
+    The defaults are Diffusion Policy's transformer recipe (Chi et al., RSS 2023: 2 observation
+    steps, chunks of 16 with 8 executed, 100 DDPM steps, squared-cosine betas, epsilon
+    prediction, dropout 0.1) at a CPU-sized width. The fields an experiment sets (``n_obs_steps``,
+    ``horizon``, ``n_action_steps``, ``d_model``, ``n_layers``, ``n_heads``, ``dropout``,
+    ``num_train_timesteps``, ``num_inference_steps``, ``prediction_type``) are its ``policy.*``
+    settings under the same names (:func:`ppl_rl.config.policy_module_settings`), checked by the
+    same :func:`check_policy_settings`. A run takes the experiment's defaults
+    (:class:`ppl_rl.config.PolicyConfig`), two of which differ from these: dropout 0.0 and
+    ``sample`` prediction (chosen by measurement, docs/LEARNING.md).
 
     Args:
         state_dim: state width ``S``.
@@ -47,7 +96,7 @@ class DiffusionPolicyConfig:
         n_obs_steps: observation steps in the condition. Defaults to 2.
         horizon: actions per predicted chunk. Defaults to 16.
         n_action_steps: actions executed per chunk before re-planning. Defaults to 8.
-        embed_dim: transformer width ``D``. Defaults to 128.
+        d_model: transformer width ``D``. Defaults to 128.
         n_layers: transformer layers. Defaults to 4.
         n_heads: attention heads. Defaults to 4.
         dropout: attention/residual dropout. Defaults to 0.1.
@@ -63,7 +112,8 @@ class DiffusionPolicyConfig:
         num_train_timesteps: DDPM steps. Defaults to 100.
         num_inference_steps: DDIM steps. Defaults to 10.
         beta_schedule: diffusers beta schedule. Defaults to ``"squaredcos_cap_v2"``.
-        prediction_type: ``"epsilon"`` or ``"sample"``. Defaults to ``"epsilon"``.
+        prediction_type: ``"epsilon"`` or ``"sample"`` (:data:`PREDICTION_TYPES`). Defaults to
+            ``"epsilon"``.
         clip_sample: clip predicted clean samples to ``[-1, 1]``. Defaults to ``True``.
 
     Example:
@@ -78,7 +128,7 @@ class DiffusionPolicyConfig:
     n_obs_steps: int = 2
     horizon: int = 16
     n_action_steps: int = 8
-    embed_dim: int = 128
+    d_model: int = 128
     n_layers: int = 4
     n_heads: int = 4
     dropout: float = 0.1
@@ -96,28 +146,17 @@ class DiffusionPolicyConfig:
     clip_sample: bool = True
 
     def __post_init__(self) -> None:
-        if self.state_dim < 1 or self.action_dim < 1:
-            raise ValueError(
-                f"state_dim and action_dim must be >= 1, got {self.state_dim}, {self.action_dim}"
-            )
-        if self.text_dim < 0:
-            raise ValueError(f"text_dim must be >= 0, got {self.text_dim}")
-        if not 1 <= self.n_action_steps <= self.horizon:
-            raise ValueError(
-                f"need 1 <= n_action_steps <= horizon, got {self.n_action_steps}, {self.horizon}"
-            )
-        if self.n_obs_steps < 1:
-            raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
-        if self.embed_dim % self.n_heads != 0:
-            raise ValueError(f"embed_dim ({self.embed_dim}) must be divisible by n_heads ({self.n_heads})")
-        if self.ffn not in ("mlp", "moe"):
-            raise ValueError(f"ffn must be 'mlp' or 'moe', got {self.ffn!r}")
-        if self.state_norm not in ("min_max", "mean_std"):
-            raise ValueError(f"state_norm must be 'min_max' or 'mean_std', got {self.state_norm!r}")
-        if self.prediction_type not in ("epsilon", "sample"):
-            raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {self.prediction_type!r}")
-        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
-            raise ValueError("need 1 <= num_inference_steps <= num_train_timesteps")
+        try:
+            check_int("state_dim", self.state_dim, 1)
+            check_int("action_dim", self.action_dim, 1)
+            check_int("text_dim", self.text_dim, 0)
+            check_policy_settings(self)
+            check_choice("ffn", self.ffn, FFN_TYPES)
+            check_choice("state_norm", self.state_norm, STATE_NORMS)
+        except ConfigError as err:
+            # A plain ValueError: a bad module setting is the caller's bug (a user's bad setting
+            # is refused earlier, by validate_config), so it must keep its traceback (ppl_rl.cli).
+            raise ValueError(f"DiffusionPolicyConfig: {err}") from None
         if self.image_shape is not None:
             self.image_shape = tuple(int(s) for s in self.image_shape)
             if len(self.image_shape) != 3:
@@ -149,7 +188,7 @@ class DiffusionPolicy(nn.Module):
         **overrides: config fields (override those of ``config``).
 
     Example:
-        >>> policy = DiffusionPolicy(state_dim=10, action_dim=4, text_dim=32, embed_dim=32, n_layers=2)
+        >>> policy = DiffusionPolicy(state_dim=10, action_dim=4, text_dim=32, d_model=32, n_layers=2)
         >>> policy.set_normalization_stats({
         ...     STATE: dict(min=-torch.ones(10), max=torch.ones(10)),
         ...     ACTION: dict(min=-torch.ones(4), max=torch.ones(4))})
@@ -172,18 +211,18 @@ class DiffusionPolicy(nn.Module):
         self.normalizer = Normalizer(
             {"state": c.state_norm, "action": "min_max"}, {"state": [c.state_dim], "action": [c.action_dim]}
         )
-        self.state_encoder = StateEncoder(c.state_dim, c.embed_dim)
+        self.state_encoder = StateEncoder(c.state_dim, c.d_model)
         self.image_encoder = (
-            ImageEncoder(c.embed_dim, in_channels=c.image_shape[0], n_keypoints=c.n_keypoints)
+            ImageEncoder(c.d_model, in_channels=c.image_shape[0], n_keypoints=c.n_keypoints)
             if c.image_shape is not None
             else None
         )
-        self.text_proj = TextProjection(c.text_dim, c.embed_dim) if c.text_dim > 0 else None
+        self.text_proj = TextProjection(c.text_dim, c.d_model) if c.text_dim > 0 else None
         self.model = PromptDiT(
             action_dim=c.action_dim,
             horizon=c.horizon,
             n_cond_tokens=c.n_cond_tokens,
-            embed_dim=c.embed_dim,
+            embed_dim=c.d_model,
             n_layers=c.n_layers,
             n_heads=c.n_heads,
             dropout=c.dropout,
@@ -215,10 +254,6 @@ class DiffusionPolicy(nn.Module):
         if self.image_encoder is not None:
             keys.append(IMAGE)
         return keys
-
-    def prompt_shape(self, prompt_length: int) -> tuple[int, int, int]:
-        """Per-sample prompt shape ``(n_layers, Lp, D)`` the policy accepts."""
-        return (self.config.n_layers, prompt_length, self.config.embed_dim)
 
     def set_normalization_stats(self, stats: Mapping) -> None:
         """Set state/action statistics from ``DemoDataset.stats()``.
@@ -357,7 +392,7 @@ class DiffusionActor(TensorDictModuleBase):
             one-at-a-time one. Defaults to 16; 1 disables it.
 
     Example:
-        >>> policy = DiffusionPolicy(state_dim=10, action_dim=4, embed_dim=32, n_layers=1)
+        >>> policy = DiffusionPolicy(state_dim=10, action_dim=4, d_model=32, n_layers=1)
         >>> policy.normalizer.set_stats({"state": dict(min=-torch.ones(10), max=torch.ones(10)),
         ...                              "action": dict(min=-torch.ones(4), max=torch.ones(4))})
         >>> from tensordict import TensorDict

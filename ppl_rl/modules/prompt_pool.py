@@ -23,6 +23,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_WEIGHTS, SKILL_ID
+from ppl_rl.seeds import POOL_SEED_FACTOR
 
 POOL_MODES = ("open", "scoped")
 
@@ -192,7 +193,7 @@ class PrimitivePromptPool(TensorDictModuleBase):
 
         # Seeded by the stage (number of existing components) so that expanding a reloaded
         # pool draws the same components as expanding the original one.
-        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.num_components)
+        g = torch.Generator().manual_seed(self.seed * POOL_SEED_FACTOR + self.num_components)
         # Unit rows of size prompt_dim have entries of std 1/sqrt(prompt_dim): rescale to the
         # requested per-entry std (scaling keeps them orthogonal).
         p = orthogonal_rows(n, self.prompt_dim, existing(self.P), g) * (

@@ -42,7 +42,7 @@ class DiffusionLoss(LossModule):
 
     Example:
         >>> from ppl_rl.keys import ACTION, STATE, STATE_HISTORY
-        >>> policy = DiffusionPolicy(state_dim=6, action_dim=4, embed_dim=32, n_layers=1)
+        >>> policy = DiffusionPolicy(state_dim=6, action_dim=4, d_model=32, n_layers=1)
         >>> policy.set_normalization_stats({STATE: dict(min=-torch.ones(6), max=torch.ones(6)),
         ...                                 ACTION: dict(min=-torch.ones(4), max=torch.ones(4))})
         >>> loss = DiffusionLoss(policy)

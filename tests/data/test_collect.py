@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import ppl_rl.envs
-from ppl_rl.data import DemoDataset, collect_demos, episode_seeds, open_demo_folder, read_meta, skill_dir
+from ppl_rl.data import DemoDataset, collect_demos, demo_episode_seeds, open_demo_folder, read_meta, skill_dir
 from ppl_rl.keys import ACTION, FLOW, IMAGE, SKILL_ID, STATE, STATE_HISTORY
 
 SKILL = "grasp_cube"
@@ -54,7 +54,7 @@ def test_same_seed_bit_identical_other_seed_differs(tmp_path):
 
 def test_only_successful_episodes_are_kept(tmp_path, monkeypatch):
     spec = ppl_rl.envs.get_suite("tabletop").skill(SKILL)
-    seeds = episode_seeds(0, spec.index, 6)
+    seeds = demo_episode_seeds(0, spec.index, 6)
     sabotaged = set(seeds[0::2])  # attempts 0, 2, 4 get an idle policy, which cannot lift the cube
     real = ppl_rl.envs.make_expert
 

@@ -57,7 +57,7 @@ def test_episode_seeds_are_fixed_prefix_stable_and_skill_specific():
 
 def test_evaluation_seeds_differ_from_demo_seeds():
     for skill in range(9):
-        demo = set(data.episode_seeds(0, skill, 500))
+        demo = set(data.demo_episode_seeds(0, skill, 500))
         assert not demo & set(episode_seeds(0, skill, 100))
 
 

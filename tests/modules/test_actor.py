@@ -6,6 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from ppl_rl.config import ConfigError
 from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
 from ppl_rl.modules.actor import EMA, DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
 from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
@@ -24,7 +25,7 @@ STATS = {
 
 
 def _policy(**kw) -> DiffusionPolicy:
-    cfg = {"state_dim": S, "action_dim": A, "text_dim": DT, "embed_dim": 32, "n_layers": 2, "n_heads": 4}
+    cfg = {"state_dim": S, "action_dim": A, "text_dim": DT, "d_model": 32, "n_layers": 2, "n_heads": 4}
     policy = DiffusionPolicy(**{**cfg, **kw})
     policy.set_normalization_stats(STATS)
     return policy.eval()
@@ -85,6 +86,16 @@ def test_config_validation():
         DiffusionPolicyConfig(state_dim=S, action_dim=A, n_action_steps=17)
     with pytest.raises(ValueError, match="ffn"):
         DiffusionPolicyConfig(state_dim=S, action_dim=A, ffn="dense")
+    with pytest.raises(ValueError) as info:
+        DiffusionPolicyConfig(state_dim=S, action_dim=A, d_model=30, n_heads=4)
+    # The experiment's checks, named without the "policy." prefix; a plain ValueError (a caller's
+    # bug keeps its traceback in the recipes), not a ConfigError.
+    assert str(info.value) == "DiffusionPolicyConfig: d_model=30: must be divisible by n_heads=4"
+    assert not isinstance(info.value, ConfigError)
+    with pytest.raises(ValueError, match=r"^DiffusionPolicyConfig: prediction_type=v: .*: sample, epsilon$"):
+        DiffusionPolicyConfig(state_dim=S, action_dim=A, prediction_type="v")
+    with pytest.raises(ValueError, match=r"^DiffusionPolicyConfig: state_dim=0: must be an integer >= 1$"):
+        DiffusionPolicyConfig(state_dim=0, action_dim=A)
     assert (
         DiffusionPolicyConfig(state_dim=S, action_dim=A, text_dim=DT, image_shape=(3, 32, 32)).n_cond_tokens
         == 5
@@ -114,7 +125,7 @@ def test_policy_with_images_and_missing_keys():
 
 
 def test_unset_stats_raise():
-    policy = DiffusionPolicy(state_dim=S, action_dim=A, embed_dim=32, n_layers=1)
+    policy = DiffusionPolicy(state_dim=S, action_dim=A, d_model=32, n_layers=1)
     with pytest.raises(RuntimeError, match="not set"):
         policy.predict_chunk({STATE_HISTORY: torch.randn(1, 2, S)})
 
@@ -325,7 +336,7 @@ def test_actor_in_a_torchrl_rollout_replans_on_reset():
 
 def test_a_chunk_planned_alone_equals_it_planned_beside_others():
     # Why planning pads to min_plan_rows: without it, a 1-row GEMM takes another MKL path.
-    policy = _policy(embed_dim=64, n_heads=4)
+    policy = _policy(d_model=64, n_heads=4)
     obs = _obs(20)
     seeds = list(range(100, 120))
     alone = DiffusionActor(policy)

@@ -21,7 +21,7 @@ STATS = {
 
 
 def _policy(**kw) -> DiffusionPolicy:
-    policy = DiffusionPolicy(state_dim=S, action_dim=A, text_dim=DT, embed_dim=D, n_layers=L, **kw)
+    policy = DiffusionPolicy(state_dim=S, action_dim=A, text_dim=DT, d_model=D, n_layers=L, **kw)
     policy.set_normalization_stats(STATS)
     return policy
 
