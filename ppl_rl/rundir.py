@@ -189,7 +189,7 @@ class RunDir:
         atomic_write_json(self.state_file, self._state)
 
     def journaled(self, step: str, compute: Callable[[], Any]) -> Any:
-        """The payload of ``step``: read back when it is done, else ``compute()``\ d and recorded.
+        """The payload of ``step``: read back when it is done, else computed by ``compute()`` and recorded.
 
         Example:
             >>> import tempfile
