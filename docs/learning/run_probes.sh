@@ -17,6 +17,11 @@ declare -A probe=(
   [de_sample_lr1e-3_b64]="policy.state_bounds=data_or_env policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000"
   [de_sample_lr1e-3_b64_clean]="policy.state_bounds=data_or_env policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000 data.action_label=clean data.root=runs/learning/demos_clean"
   [de_sample_lr1e-3_b64_exec4]="policy.state_bounds=data_or_env policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000 policy.n_action_steps=4"
+  [de_sample_lr3e-3_b64]="policy.state_bounds=data_or_env policy.prediction_type=sample train.lr_lifelong=3e-3 train.batch_size=64 train.lifelong_steps=4000"
+  [de_sample_lr3e-4_b64]="policy.state_bounds=data_or_env policy.prediction_type=sample train.lr_lifelong=3e-4 train.batch_size=64 train.lifelong_steps=4000"
+  [de_sample_lr1e-3_b128]="policy.state_bounds=data_or_env policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=128 train.lifelong_steps=2000"
+  [de_sample_lr1e-3_b32]="policy.state_bounds=data_or_env policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=32 train.lifelong_steps=8000"
+  [de_epsilon_lr1e-3_b64]="policy.state_bounds=data_or_env policy.prediction_type=epsilon train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000"
   # state normalised with the scene's bounds (policy.state_bounds=env)
   [env_sample_lr1e-3_b64]="policy.state_bounds=env policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000"
   [env_epsilon_lr1e-3_b64]="policy.state_bounds=env policy.prediction_type=epsilon train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000"
@@ -28,7 +33,8 @@ declare -A probe=(
   [env_sample_lr1e-3_b32]="policy.state_bounds=env policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=32 train.lifelong_steps=8000"
 )
 order=(sample_lr1e-3_b64 epsilon_lr1e-3_b64 de_sample_lr1e-3_b64 de_sample_lr1e-3_b64_clean
-       de_sample_lr1e-3_b64_exec4 env_sample_lr1e-3_b64 env_sample_lr1e-3_b64_clean env_sample_lr3e-3_b64
+       de_sample_lr1e-3_b64_exec4 de_sample_lr3e-3_b64 de_sample_lr3e-4_b64 de_sample_lr1e-3_b128
+       de_sample_lr1e-3_b32 de_epsilon_lr1e-3_b64 env_sample_lr1e-3_b64 env_sample_lr1e-3_b64_clean env_sample_lr3e-3_b64
        env_sample_lr1e-3_b128 env_sample_lr1e-3_b64_exec4 env_epsilon_lr1e-3_b64 env_sample_lr3e-4_b64 env_sample_lr1e-3_b32)
 names=("$@"); [ ${#names[@]} -eq 0 ] && names=("${order[@]}")
 for name in "${names[@]}"; do
