@@ -330,6 +330,11 @@ class DemoDataset:
         """Restore :meth:`state_dict`: the next batches are those the saved run would have drawn."""
         self.generator.set_state(state["generator"])
 
+    def reseed(self, seed: int) -> None:
+        """Restart the sampling generator from ``seed``."""
+        self.seed = int(seed)
+        self.generator.manual_seed(self.seed)
+
     # ---------------------------------------------------------------- data access
     def episode(self, i: int) -> TensorDict:
         """The stored steps of episode ``i`` (in storage order), as an in-memory TensorDict."""
@@ -410,10 +415,23 @@ class MultiSkillDataset:
 
     @classmethod
     def from_datasets(cls, datasets: Sequence[DemoDataset], weights: Sequence[float] | None = None,
-                      seed: int | None = None) -> MultiSkillDataset:
-        """Mix existing datasets (e.g. replay subsets and the current skill's dataset)."""
+                      seed: int | None = None, reseed_datasets: bool = False) -> MultiSkillDataset:
+        """Mix existing datasets (e.g. replay subsets and the current skill's dataset).
+
+        With ``reseed_datasets``, every dataset's sampling generator is reseeded from ``seed``
+        (as the constructor seeds the datasets it builds): the mix then draws the same batches
+        whatever the datasets were used for before. Replay buffers shared by several phases need
+        it, or a phase's batches depend on how far the previous phases advanced their generators
+        (which a resumed run cannot know when it restarts at a phase boundary).
+        """
         self = cls.__new__(cls)
-        self._init(list(datasets), weights, int(cls._seeds(seed, 0)[0]))
+        seeds = cls._seeds(seed, len(datasets))
+        if reseed_datasets:
+            if seed is None:
+                raise ValueError("MultiSkillDataset.from_datasets: reseed_datasets needs a seed")
+            for d, sd in zip(datasets, seeds[1:]):
+                d.reseed(int(sd))
+        self._init(list(datasets), weights, int(seeds[0]))
         return self
 
     @staticmethod

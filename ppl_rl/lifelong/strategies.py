@@ -250,8 +250,11 @@ class ERStrategy(SequentialStrategy):
             return current
         frac = self.cfg.baseline.er_replay_fraction
         weights = [1.0 - frac] + [frac / len(earlier)] * len(earlier)
+        # The replay buffers serve every later stage: reseeded per stage, so that a stage's batches
+        # do not depend on the stages before it (nor on where a resumed run restarted).
         return MultiSkillDataset.from_datasets([current, *earlier], weights=weights,
-                                               seed=self.cfg.seed * REPLAY_SEED_FACTOR + stage)
+                                               seed=self.cfg.seed * REPLAY_SEED_FACTOR + stage,
+                                               reseed_datasets=True)
 
 
 class LoRAStrategy(Strategy):
@@ -270,24 +273,16 @@ class LoRAStrategy(Strategy):
         self.lora = TaskLoRA(self.policy.model, rank=self.cfg.baseline.lora_rank)
         self._training_skill: str | None = None
 
-    def _enable_adapters(self, enabled: bool) -> None:
-        _PeftRules.enable_adapters(self.policy.model, enabled)
-
     def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
         self.modules.requires_grad_(False)  # encoders too, not only the transformer
-        self._enable_adapters(True)
         self.lora.add_adapter(skill)  # only the new adapter trains
         self._training_skill = skill
         params = list(self.lora.adapter_parameters(skill).values())
         return [{"params": params, "lr": self.lifelong_lr(self.cfg.train.lr_backbone)}]
 
     def eval_policy(self, text_module, skill, skill_id, mode="open", seed=None):
-        if skill in self.lora.adapters:
-            self._enable_adapters(True)
-            # The adapter being trained stays trainable (evaluation of FWT checkpoints mid-stage).
-            self.lora.set_adapter(skill, trainable=skill == self._training_skill)
-        else:
-            self._enable_adapters(False)
+        # The adapter being trained stays trainable (evaluation of FWT checkpoints mid-stage).
+        self.lora.use(skill, trainable=skill == self._training_skill)
         return super().eval_policy(text_module, skill, skill_id, mode, seed)
 
     def structure(self) -> dict[str, Any]:
@@ -295,38 +290,7 @@ class LoRAStrategy(Strategy):
 
     def _fingerprint_tensors(self, skill: str, skill_id: int, mode: str):
         # A skill's policy reads the backbone and its own adapter only (none for pre-training skills).
-        yield from _PeftRules.tensors_of_adapter(super()._fingerprint_tensors(skill, skill_id, mode), skill)
-
-
-class _PeftRules:
-    """The two things :class:`LoRAStrategy` needs from peft that :class:`~ppl_rl.modules.lora.TaskLoRA`
-    does not offer, kept here in one place.
-
-    ``TaskLoRA`` (``ppl_rl/modules/lora.py``, not this module's to change) can select an adapter
-    but not run with none (pre-training skills run on the bare backbone), and does not say which
-    state-dict names belong to an adapter. Until it does, this helper toggles peft's
-    ``BaseTunerLayer`` itself and repeats ``TaskLoRA.adapter_parameters``'s naming rule
-    (``...lora_A.<adapter>.weight``); a change to either in modules/ must be mirrored here.
-    """
-
-    @staticmethod
-    def enable_adapters(model: nn.Module, enabled: bool) -> None:
-        """Switches every LoRA wrapper of ``model`` on (the active adapter) or off (bare backbone)."""
-        from peft.tuners.tuners_utils import BaseTunerLayer
-
-        for m in model.modules():
-            if isinstance(m, BaseTunerLayer):
-                m.enable_adapters(enabled)
-
-    @staticmethod
-    def tensors_of_adapter(named: Any, adapter: str):
-        """The ``(name, tensor)`` pairs of ``named`` that the backbone with ``adapter`` computes with:
-        every non-LoRA tensor and ``adapter``'s LoRA weights (none for a skill without adapter)."""
-        for name, value in named:
-            if "lora_" not in name or name.split(".")[-2] == adapter:
-                # peft renames a wrapped layer's weight `<layer>.base_layer.weight`; a disabled
-                # wrapper computes exactly the base layer, so the name must not matter.
-                yield name.replace(".base_layer.", "."), value
+        yield from self.lora.tensors_used_by(super()._fingerprint_tensors(skill, skill_id, mode), skill)
 
 
 class PPLStrategy(Strategy):
@@ -427,7 +391,7 @@ class PPLStrategy(Strategy):
         uses_pool = self.pool_active and (mode == "open" or int(skill_id) in self.pool.skills)
         n_chunks = len(self.pool.chunk_sizes)
         if uses_pool and mode == "scoped":
-            n_chunks = _chunks_in_scope(self.pool, int(skill_id))
+            n_chunks = self.pool.chunks_in_scope(int(skill_id))
         for name, value in super()._fingerprint_tensors(skill, skill_id, mode):
             if name.startswith(("pool.", "query.")):
                 if not uses_pool or name.endswith("_extra_state"):
@@ -435,22 +399,6 @@ class PPLStrategy(Strategy):
                 if name.startswith("pool.") and int(name.rsplit(".", 1)[-1]) >= n_chunks:
                     continue
             yield name, value
-
-
-def _chunks_in_scope(pool: PrimitivePromptPool, skill_id: int) -> int:
-    """How many of the pool's chunks (``pool.P[i]``) take part in ``skill_id``'s scoped prompt.
-
-    The pool knows a skill's scope as a number of components but has no call naming the chunks
-    (the ``pool.P.<i>`` state-dict entries) inside it; this re-derives them from
-    ``pool.chunk_sizes``, which ``ppl_rl/modules/prompt_pool.py`` (not this module's) must keep
-    meaning "component counts of the chunks, in order".
-    """
-    scope, total, n_chunks = pool.scope(skill_id), 0, 0
-    for size in pool.chunk_sizes:
-        if total + size > scope:
-            break
-        total, n_chunks = total + size, n_chunks + 1
-    return n_chunks
 
 
 class PPLTextStrategy(PPLStrategy):
@@ -470,12 +418,8 @@ class PPLNoPretrainStrategy(PPLStrategy):
 
 
 class _PoolPrompt(TensorDictModuleBase):
-    """Query network then prompt pool, as one module writing ``PROMPT`` (or nothing when idle).
-
-    The pool has one mode attribute shared by every caller and no per-call mode argument, so the
-    forward sets the mode it needs and puts the previous one back (not thread-safe; nothing here
-    runs two policies of one strategy at once).
-    """
+    """Query network then prompt pool in ``mode``, as one module writing ``PROMPT`` (or nothing
+    when the pool does not take part yet)."""
 
     def __init__(self, strategy: PPLStrategy, mode: str = "open") -> None:
         super().__init__()
@@ -497,12 +441,7 @@ class _PoolPrompt(TensorDictModuleBase):
                 return tensordict
             if not all(known):
                 raise ValueError("a scoped batch mixes skills with and without prompts; evaluate them apart")
-        previous = s.pool.mode
-        s.pool.mode = self.mode
-        try:
-            return s.pool(s.query(tensordict))
-        finally:
-            s.pool.mode = previous
+        return s.pool(s.query(tensordict), mode=self.mode)
 
 
 STRATEGIES: dict[str, type[Strategy]] = {

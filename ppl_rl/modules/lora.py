@@ -5,7 +5,7 @@ output projections of the self- and cross-attention of every transformer layer; 
 all other adapters stay frozen, so learning skill ``k`` cannot change what skills ``< k`` compute
 with their own adapters. Adapters are injected with ``peft.inject_adapter_in_model`` (which works on
 any ``nn.Module`` whose ``nn.Linear`` names match ``target_modules``) and switched with
-``peft.functional.set_adapter``. ``peft`` is imported when :class:`TaskLoRA` is built, since it
+``peft.functional.set_adapter``; :meth:`TaskLoRA.use_backbone` switches them all off. ``peft`` is imported when :class:`TaskLoRA` is built, since it
 takes seconds to import.
 """
 
@@ -96,11 +96,56 @@ class TaskLoRA:
         """
         from peft.functional import set_adapter
 
+        from peft.tuners.tuners_utils import BaseTunerLayer
+
         if task_name not in self.adapters:
             raise KeyError(f"unknown adapter {task_name!r}; adapters: {self.adapters}")
         self.model.requires_grad_(False)
+        for m in self.model.modules():  # after use_backbone
+            if isinstance(m, BaseTunerLayer):
+                m.enable_adapters(True)
         set_adapter(self.model, task_name, inference_mode=not trainable)
         self.active_adapter = task_name
+
+    def use_backbone(self) -> None:
+        """Run the bare backbone: every adapter is switched off (and frozen with the backbone).
+
+        A disabled peft wrapper computes exactly its base layer; :meth:`set_adapter` switches the
+        adapters back on. Skills learned before any adapter (pre-training skills) run this way.
+        """
+        from peft.tuners.tuners_utils import BaseTunerLayer
+
+        self.model.requires_grad_(False)
+        for m in self.model.modules():
+            if isinstance(m, BaseTunerLayer):
+                m.enable_adapters(False)
+        self.active_adapter = None
+
+    def use(self, task_name: str | None, trainable: bool = False) -> None:
+        """Compute as ``task_name``'s policy: its adapter, or the bare backbone for ``None`` or a
+        task without adapter."""
+        if task_name is None or task_name not in self.adapters:
+            self.use_backbone()
+        else:
+            self.set_adapter(task_name, trainable=trainable)
+
+    def tensors_used_by(self, named, task_name: str | None):
+        """The ``(name, tensor)`` pairs of ``named`` (e.g. ``model.state_dict().items()``) that the
+        model computes with as :meth:`use` ``(task_name)``: every non-LoRA tensor and the task's own
+        LoRA weights. peft's ``<layer>.base_layer.weight`` is reported as ``<layer>.weight``: with
+        its adapters off a wrapper computes exactly its base layer, so the name must not matter."""
+        for name, value in named:
+            if not self._is_lora(name) or self._adapter_of(name) == task_name:
+                yield name.replace(".base_layer.", "."), value
+
+    @staticmethod
+    def _is_lora(name: str) -> bool:
+        return "lora_" in name
+
+    @staticmethod
+    def _adapter_of(name: str) -> str:
+        # peft names LoRA tensors `...lora_A.<adapter>.weight`.
+        return name.split(".")[-2]
 
     def adapter_parameters(self, task_name: str) -> dict[str, nn.Parameter]:
         """The LoRA parameters of ``task_name`` by full name."""
@@ -109,7 +154,7 @@ class TaskLoRA:
         return {
             name: p
             for name, p in self.model.named_parameters()
-            if "lora_" in name and name.split(".")[-2] == task_name
+            if self._is_lora(name) and self._adapter_of(name) == task_name
         }
 
     def adapter_state_dict(self, task_name: str) -> dict[str, Tensor]:

@@ -255,6 +255,17 @@ class PrimitivePromptPool(TensorDictModuleBase):
             )
         return self.skills[key]
 
+    def chunks_in_scope(self, skill: int | str) -> int:
+        """How many chunks (``P[i]``, ``K[i]``, ``A[i]``, in order) ``skill``'s scoped prompt reads:
+        the entries of the state dict that can change its prompt are ``P.<i>``, ``K.<i>`` and
+        ``A.<i>`` for ``i`` below this number."""
+        scope, total, n_chunks = self.scope(skill), 0, 0
+        for size in self.chunk_sizes:
+            if total >= scope:
+                break
+            total, n_chunks = total + size, n_chunks + 1
+        return n_chunks
+
     # ------------------------------------------------------------------ computation
     def _combine(self, q: torch.Tensor, n: int, exact: bool) -> tuple[torch.Tensor, torch.Tensor]:
         # Uses exactly the first n components: slicing (not masking) keeps a scoped skill's
@@ -284,7 +295,7 @@ class PrimitivePromptPool(TensorDictModuleBase):
         return prompt.reshape(q.shape[0], *P.shape[1:]), alpha
 
     def compute(
-        self, query: torch.Tensor, skill: torch.Tensor | Sequence[int | str] | None = None
+        self, query: torch.Tensor, skill: torch.Tensor | Sequence[int | str] | None = None, mode: str | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Prompt and weights for a tensor query.
 
@@ -292,6 +303,7 @@ class PrimitivePromptPool(TensorDictModuleBase):
             query: float ``[..., Dq]``.
             skill: per-sample skills for ``"scoped"`` mode: int tensor ``[...]`` or ``[..., 1]``,
                 or a sequence of ids/instructions (flat batch). Ignored in ``"open"`` mode.
+            mode: ``"open"`` or ``"scoped"`` for this call; ``None`` (default) uses :attr:`mode`.
 
         Returns:
             ``prompt`` ``[..., n_layers, Lp, D]`` and ``weights`` ``[..., M]`` (0 out of scope).
@@ -300,10 +312,11 @@ class PrimitivePromptPool(TensorDictModuleBase):
             raise ValueError(
                 f"PrimitivePromptPool: {PROMPT_QUERY!r} must be [..., {self.query_dim}], got {tuple(query.shape)}"
             )
+        mode = self._check_mode(mode)
         lead = query.shape[:-1]
         q = query.reshape(-1, self.query_dim)
         m = self.num_components
-        if self.mode == "open":
+        if mode == "open":
             prompt, alpha = self._combine(q, m, exact=False)
         else:
             scopes = self._scopes(skill, q.shape[0])
@@ -338,16 +351,27 @@ class PrimitivePromptPool(TensorDictModuleBase):
             )
         return [self.scope(v) for v in values]
 
+    def _check_mode(self, mode: str | None) -> str:
+        if mode is None:
+            return self.mode
+        if mode not in POOL_MODES:
+            raise ValueError(f"PrimitivePromptPool: unknown mode {mode!r}; valid: {POOL_MODES}")
+        return mode
+
     def forward(
-        self, tensordict: TensorDictBase | torch.Tensor, skill: Any = None
+        self, tensordict: TensorDictBase | torch.Tensor, skill: Any = None, mode: str | None = None
     ) -> TensorDictBase | tuple[torch.Tensor, torch.Tensor]:
-        """TensorDict in, TensorDict out; or a tensor query in, ``(prompt, weights)`` out."""
+        """TensorDict in, TensorDict out; or a tensor query in, ``(prompt, weights)`` out.
+
+        ``mode`` overrides :attr:`mode` for this call (several policies may share one pool).
+        """
+        mode = self._check_mode(mode)
         if isinstance(tensordict, torch.Tensor):
-            return self.compute(tensordict, skill)
+            return self.compute(tensordict, skill, mode)
         query = tensordict.get(PROMPT_QUERY, None)
         if query is None:
             raise KeyError(f"PrimitivePromptPool: {PROMPT_QUERY!r} not found in {tensordict}")
-        if self.mode == "scoped":
+        if mode == "scoped":
             skill = tensordict.get(self.scope_key, None)
             if skill is None:
                 raise KeyError(
@@ -358,7 +382,7 @@ class PrimitivePromptPool(TensorDictModuleBase):
                 from ppl_rl.modules.text import _flatten_strings
 
                 skill, _ = _flatten_strings(skill, self.scope_key)
-        prompt, alpha = self.compute(query, skill)
+        prompt, alpha = self.compute(query, skill, mode)
         tensordict.set(PROMPT, prompt)
         tensordict.set(PROMPT_WEIGHTS, alpha)
         return tensordict

@@ -172,6 +172,22 @@ def test_multi_skill_rejects_mismatched_windows(demo_root):
         MultiSkillDataset.from_datasets([a, b])
 
 
+def test_reseeded_mix_does_not_depend_on_earlier_use(demo_root):
+    # Replay buffers serve several phases; a phase's batches must not depend on how far earlier
+    # phases advanced the buffers' generators (a resume at a phase boundary cannot know that).
+    def mix(used_before: int, reseed: bool):
+        a = DemoDataset(demo_root, "grasp_cube", seed=1)
+        b = DemoDataset(demo_root, "open_drawer", seed=2)
+        for _ in range(used_before):
+            a.sample(8), b.sample(8)
+        return MultiSkillDataset.from_datasets([a, b], seed=5, reseed_datasets=reseed).sample(64)
+
+    assert (mix(0, True) == mix(3, True)).all()
+    assert not (mix(0, False) == mix(3, False)).all()  # without reseeding they differ
+    with pytest.raises(ValueError, match="needs a seed"):
+        MultiSkillDataset.from_datasets([DemoDataset(demo_root, "grasp_cube", seed=1)], reseed_datasets=True)
+
+
 def test_replay_subset_is_bounded_and_self_contained(tmp_path):
     write_skill(tmp_path, "s", [6] * 10)
     ds = DemoDataset(tmp_path, "s", horizon=4, seed=0, with_image=True)

@@ -74,3 +74,35 @@ def test_adapter_errors():
     with pytest.raises(KeyError, match="unknown adapter"):
         lora.set_adapter("b")
     assert lora.num_parameters("a") == 2 * 4 * 2 * 8 * 32
+
+
+def test_use_switches_between_backbone_and_adapters():
+    dit = PromptDiT(action_dim=4, horizon=16, n_cond_tokens=3, embed_dim=32, n_layers=2, dropout=0.0)
+    x, t, cond = _inputs()
+    plain = dit(x, t, cond).detach()
+    lora = TaskLoRA(dit, rank=4)
+    lora.add_adapter("task_a")
+    _train(dit, lora)
+    out_a = dit(x, t, cond).detach()
+    lora.use(None)  # the bare backbone: bit for bit what it computed before any adapter
+    assert lora.active_adapter is None and torch.equal(dit(x, t, cond), plain)
+    lora.use("not_an_adapter")  # a skill learned without adapter runs on the backbone too
+    assert torch.equal(dit(x, t, cond), plain)
+    lora.use("task_a")
+    assert torch.equal(dit(x, t, cond), out_a)
+    assert not any(p.requires_grad for p in dit.parameters())
+    lora.use("task_a", trainable=True)
+    assert {n for n, p in dit.named_parameters() if p.requires_grad} == set(lora.adapter_parameters("task_a"))
+
+
+def test_tensors_used_by_names_the_backbone_and_one_adapter():
+    dit = PromptDiT(action_dim=4, horizon=16, n_cond_tokens=3, embed_dim=32, n_layers=1, dropout=0.0)
+    bare = set(dit.state_dict())
+    lora = TaskLoRA(dit, rank=4)
+    lora.add_adapter("task_a")
+    lora.add_adapter("task_b")
+    named = list(dit.state_dict().items())
+    assert {n for n, _ in lora.tensors_used_by(named, None)} == bare
+    used_a = {n for n, _ in lora.tensors_used_by(named, "task_a")}
+    assert used_a - bare == {n.replace(".base_layer.", ".") for n in lora.adapter_parameters("task_a")}
+    assert not any(".task_b." in n for n in used_a)

@@ -191,3 +191,34 @@ def test_scoped_by_instruction_in_a_tensordict():
     assert torch.equal(out[PROMPT][0], pool.compute(query[:1], ["grasp the cube"])[0][0])
     assert torch.count_nonzero(out[PROMPT_WEIGHTS][0, 3:]) == 0
     assert torch.count_nonzero(out[PROMPT_WEIGHTS][1, 3:]) == 2
+
+
+def test_mode_per_call_leaves_the_pool_mode_alone():
+    pool = make_pool(3)
+    pool.register_skill(0)
+    pool.expand(2)
+    pool.register_skill(1)
+    query = torch.randn(4, DQ)
+    skills = torch.tensor([0, 0, 1, 1])
+    scoped, w = pool.compute(query, skills, mode="scoped")
+    assert pool.mode == "open"
+    assert torch.count_nonzero(w[:2, 3:]) == 0 and torch.count_nonzero(w[2:, 3:]) > 0
+    pool.mode = "scoped"
+    assert torch.equal(pool.compute(query, skills)[0], scoped)
+    td = TensorDict({PROMPT_QUERY: query}, batch_size=[4])
+    open_td = pool(td.clone(), mode="open")  # no skill needed in open mode, whatever pool.mode says
+    assert pool.mode == "scoped"
+    assert torch.allclose(open_td[PROMPT][2:], scoped[2:], atol=1e-6)
+    with pytest.raises(ValueError, match="unknown mode 'closed'"):
+        pool.compute(query, skills, mode="closed")
+
+
+def test_chunks_in_scope():
+    pool = make_pool(3)
+    pool.register_skill(0)
+    pool.expand(2)
+    pool.register_skill(1)
+    pool.expand(4)
+    assert [pool.chunks_in_scope(s) for s in (0, 1)] == [1, 2]
+    with pytest.raises(KeyError, match="not registered"):
+        pool.chunks_in_scope(5)
