@@ -30,6 +30,8 @@ METHODS = (
     "ppl",  # primitive prompt learning
     "ppl_text",  # PPL ablation: text-only prompt query
     "ppl_no_pretrain_prompts",  # PPL ablation: no prompts during pre-training
+    "ppl_alg1",  # PPL variant, Algorithm 1's reading: new components + the backbone (lower lr)
+    "ppl_xattn",  # PPL variant: prompts also prefix the cross-attention's condition tokens
 )
 PROFILES = ("smoke", "default", "full", "gpu")
 #: Lifelong learning rate per method when ``train.lr_lifelong`` is unset. Measured on the earlier
@@ -38,7 +40,8 @@ PROFILES = ("smoke", "default", "full", "gpu")
 #: 0.06 / 0.18 / 0.23; LoRA 0.18 / 0.21 / diverged; not searched again for the current recipe. The PPL
 #: ablations use PPL's value so that they differ from it in one thing only. Sequential and ER
 #: fine-tune at ``lr_backbone``.
-LIFELONG_LR: dict[str, float] = {"lora": 1e-2, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2}
+LIFELONG_LR: dict[str, float] = {"lora": 1e-2, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2,
+                                 "ppl_alg1": 3e-2, "ppl_xattn": 3e-2}
 
 #: Field metadata of a setting that only lifelong stages read (or that names the run): it may
 #: differ between a run and the run whose pre-training it copies (``pretrain_from``). The keys so
@@ -117,6 +120,15 @@ class PromptConfig:
     query_dim: int = 128
     #: ``scoped``: an old skill uses the components that existed when it was learned; ``open``: all.
     modes: list[str] = field(default_factory=lambda: ["scoped", "open"], metadata=LIFELONG_ONLY)
+    #: Where prompts join the attention (:data:`ppl_rl.modules.attention.PROMPT_PLACEMENTS`):
+    #: ``pre_proj`` (before the key/value projections, layer-normed as the tokens are: the paper's
+    #: equation), ``post_proj`` (beside the projected keys/values, at their RMS: prefix tuning and
+    #: the prompt-pool reference code), ``pre_proj_raw`` (before the projections, unnormalised).
+    placement: str = "pre_proj_raw"
+    #: Initialisation of a lifelong stage's new components: ``random`` (orthogonal P, K, A, as
+    #: CODA-Prompt), or ``query`` (K from the new skill's mean query times A, so that its
+    #: weights start at 1; P at zero, so that the stage starts from the pre-trained policy).
+    new_init: str = field(default="random", metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -145,6 +157,9 @@ class TrainConfig:
     #: method. ``None``: the method's own, :data:`LIFELONG_LR` (``lr_backbone`` for the others),
     #: resolved by :func:`load_config`.
     lr_lifelong: float | None = field(default=None, metadata=LIFELONG_ONLY)
+    #: ``ppl_alg1`` only: learning rate of the backbone, which that variant trains in lifelong
+    #: stages beside the new components (Algorithm 1: "update p and model parameters").
+    lr_lifelong_backbone: float = field(default=1e-4, metadata=LIFELONG_ONLY)
     weight_decay: float = 1e-6
     warmup_steps: int = 100
     grad_clip: float = 1.0
@@ -405,7 +420,8 @@ def validate_config(cfg: Config) -> None:
     from ppl_rl.envs import get_suite
     from ppl_rl.loggers import LOGGER_KINDS, _WANDB_MODES
     from ppl_rl.modules.actor import check_policy_settings
-    from ppl_rl.modules.prompt_pool import POOL_MODES
+    from ppl_rl.modules.attention import PROMPT_PLACEMENTS
+    from ppl_rl.modules.prompt_pool import NEW_COMPONENT_INITS, POOL_MODES
     from ppl_rl.modules.query import QUERY_TYPES
     from ppl_rl.modules.text import TEXT_ENCODERS
 
@@ -458,6 +474,8 @@ def validate_config(cfg: Config) -> None:
     check_int("prompt.m_pre", q.m_pre, 1)
     check_int("prompt.m_new", q.m_new, 1)
     check_choice("prompt.query", q.query, QUERY_TYPES)
+    check_choice("prompt.placement", q.placement, PROMPT_PLACEMENTS, what="prompt placement")
+    check_choice("prompt.new_init", q.new_init, NEW_COMPONENT_INITS, what="initialisation")
     check_int("prompt.query_dim", q.query_dim, 1)
     modes = ", ".join(POOL_MODES)
     if not q.modes:
@@ -483,6 +501,7 @@ def validate_config(cfg: Config) -> None:
     check_float("train.lr_prompt", t.lr_prompt, 0.0, lo_open=True)
     if t.lr_lifelong is not None:
         check_float("train.lr_lifelong", t.lr_lifelong, 0.0, lo_open=True)
+    check_float("train.lr_lifelong_backbone", t.lr_lifelong_backbone, 0.0, lo_open=True)
     check_float("train.weight_decay", t.weight_decay, 0.0)
     check_int("train.warmup_steps", t.warmup_steps, 0)
     # 0 would not switch clipping off: clip_grad_norm_ would scale every gradient to zero.

@@ -18,13 +18,14 @@ def test_lifelong_learning_rate_resolves_to_the_method_default():
 def test_lifelong_only_keys_are_the_marked_fields():
     from ppl_rl.lifelong.pretraining import LIFELONG_ONLY_KEYS
 
-    # The tuple pretraining.py kept by hand before the fields were marked: the same set.
+    # The tuple pretraining.py kept by hand before the fields were marked, with the settings added
+    # since: the same set.
     by_hand = (
         "method", "profile", "run_dir", "pretrain_from", "logger", "wandb_mode",
         "data.lifelong_episodes", "data.lifelong_skills",
         "prompt.m_new", "prompt.modes",
         "baseline.lora_rank", "baseline.er_episodes_per_skill", "baseline.er_replay_fraction",
-        "train.lifelong_steps", "train.lr_lifelong",
+        "train.lifelong_steps", "train.lr_lifelong", "train.lr_lifelong_backbone", "prompt.new_init",
         "eval.videos", "eval.n_envs",
     )
     assert set(LIFELONG_ONLY_KEYS) == set(lifelong_only_keys()) == set(by_hand)

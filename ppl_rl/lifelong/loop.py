@@ -160,10 +160,10 @@ class LifelongExperiment:
             for k, skill in enumerate(self.lifelong_skills, start=1):
                 name, sid = f"stage{k}", self.skill_ids[skill]
                 torch.manual_seed(phase_seed(cfg.seed, k))
-                groups = s.setup_stage(k, skill, sid)
+                current = self.data.dataset(skill)
+                groups = s.setup_stage(k, skill, sid, data=current)
                 s.register_skill(skill, sid)
                 n_params = s.trainable_parameters()
-                current = self.data.dataset(skill)
                 if trainer.finished(name):
                     phase = trainer.load_final(name, s)
                 else:

@@ -17,6 +17,9 @@ method                         pre-training         new skill            sees ol
 ``ppl``                        backbone + prompts   new components only  no
 ``ppl_text``                   as ``ppl``, text-only prompt query
 ``ppl_no_pretrain_prompts``    backbone only        new components only  no
+``ppl_alg1``                   as ``ppl``           new components +     no
+                                                    backbone (lower lr)
+``ppl_xattn``                  as ``ppl``, prompts also prefix the condition tokens
 =============================  ===================  ===================  =================
 """
 
@@ -34,6 +37,7 @@ from torch import nn
 from ppl_rl import keys
 from ppl_rl.config import LIFELONG_LR, METHODS, Config, policy_module_settings
 from ppl_rl.modules.actor import DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
+from ppl_rl.modules.attention import projection_rms
 from ppl_rl.modules.lora import TaskLoRA
 from ppl_rl.modules.prompt_pool import PrimitivePromptPool
 from ppl_rl.modules.query import MotionAwareQuery
@@ -66,6 +70,8 @@ class Strategy:
     #: without prompts.
     prompt_query_type: str | None = None
     ffn = "mlp"
+    #: What a prompt prefixes (:data:`~ppl_rl.modules.transformer.PROMPT_TARGETS`).
+    prompt_targets = "self"
 
     def __init__(self, cfg: Config, state_dim: int, action_dim: int, text_dim: int, stats: dict) -> None:
         self.cfg = cfg
@@ -77,6 +83,8 @@ class Strategy:
                 ffn=self.ffn,
                 n_experts=cfg.baseline.moe_experts,
                 moe_top_k=cfg.baseline.moe_top_k,
+                prompt_placement=cfg.prompt.placement,
+                prompt_targets=self.prompt_targets,
                 **policy_module_settings(cfg.policy),
             )
         )
@@ -120,11 +128,14 @@ class Strategy:
         lr = self.cfg.train.lr_lifelong
         return float(LIFELONG_LR.get(self.name, default) if lr is None else lr)
 
-    def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+    def setup_stage(self, stage: int, skill: str, skill_id: int, data: Any = None) -> ParamGroups:
         """Prepare lifelong stage ``stage`` (1-based) learning ``skill``; returns parameter groups.
 
-        Called again, in order, when a run is resumed, so it must only change structure in a
-        deterministic way (initialisations are seeded).
+        ``data`` is the stage's training data (``sample``, ``state_dict``), for initialisations
+        that read it (PPL's ``prompt.new_init=query``), or ``None`` where only the structure
+        matters (weights loaded next). Called again, in order, when a run is resumed, so it must
+        only change structure in a deterministic way (initialisations are seeded; reading the data
+        leaves its sampling state as it was).
         """
         raise NotImplementedError(f"method {self.name!r} has no lifelong stage")
 
@@ -216,7 +227,7 @@ class SequentialStrategy(Strategy):
     name = "sequential"
     lifelong = True
 
-    def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+    def setup_stage(self, stage: int, skill: str, skill_id: int, data: Any = None) -> ParamGroups:
         groups = self.setup_pretrain()
         for g in groups:
             g["lr"] = self.lifelong_lr(g["lr"])
@@ -273,7 +284,7 @@ class LoRAStrategy(Strategy):
         self.lora = TaskLoRA(self.policy.model, rank=self.cfg.baseline.lora_rank)
         self._training_skill: str | None = None
 
-    def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+    def setup_stage(self, stage: int, skill: str, skill_id: int, data: Any = None) -> ParamGroups:
         self.modules.requires_grad_(False)  # encoders too, not only the transformer
         self.lora.add_adapter(skill)  # only the new adapter trains
         self._training_skill = skill
@@ -311,9 +322,11 @@ class PPLStrategy(Strategy):
         pc = cfg.prompt
         self.query = MotionAwareQuery(text_dim, pc.query_dim, query=self._query_type(cfg))
         n0 = pc.m_pre if self.pretrain_prompts else pc.m_new
+        # A layer's prompt: the self-attention prefix, then (ppl_xattn) the condition-token prefix.
+        length = pc.prompt_length * (2 if self.prompt_targets == "self_cross" else 1)
         self.pool = PrimitivePromptPool(
-            n0, n_layers=cfg.policy.n_layers, prompt_length=pc.prompt_length, embed_dim=cfg.policy.d_model,
-            query_dim=pc.query_dim, seed=cfg.seed,
+            n0, n_layers=cfg.policy.n_layers, prompt_length=length, embed_dim=cfg.policy.d_model,
+            query_dim=pc.query_dim, seed=cfg.seed, prompt_init_std=initial_prompt_std(cfg),
         )
         #: The pool takes part once it holds trained components (always, with pre-trained prompts).
         self.pool_active = self.pretrain_prompts
@@ -358,10 +371,10 @@ class PPLStrategy(Strategy):
             self.pool.requires_grad_(False)
         return groups
 
-    def setup_stage(self, stage: int, skill: str, skill_id: int) -> ParamGroups:
+    def setup_stage(self, stage: int, skill: str, skill_id: int, data: Any = None) -> ParamGroups:
         self.modules.requires_grad_(False)
         if self.pool_active:
-            self.pool.expand(self.cfg.prompt.m_new)
+            self.pool.expand(self.cfg.prompt.m_new, **self._new_component_init(data))
         else:
             # Without pre-trained prompts the first lifelong stage trains the initial chunk
             # (and the query network, which nothing has trained yet); later stages expand.
@@ -375,6 +388,28 @@ class PPLStrategy(Strategy):
         if q:
             groups.append({"params": q, "lr": lr})
         return groups
+
+    def _new_component_init(self, data: Any) -> dict[str, Any]:
+        """``PrimitivePromptPool.expand`` settings of a stage's new components."""
+        if self.cfg.prompt.placement == "post_proj":
+            # At the RMS of the projected keys and values the prompts sit beside, as trained.
+            attn = [m for layer in self.policy.model.layers for m in (layer.self_attn, layer.cross_attn)
+                    if self.prompt_targets == "self_cross" or m is layer.self_attn]
+            init = {"prompt_init_std": projection_rms(*(lin for a in attn for lin in (a.k_proj, a.v_proj)))}
+        else:
+            init = {}
+        if self.cfg.prompt.new_init == "query" and data is not None:
+            init["query"] = self.mean_query(data)
+        return init
+
+    def mean_query(self, data: Any, n: int = 256) -> torch.Tensor:
+        """Mean prompt query ``[Dq]`` over ``n`` training windows of ``data``; the data's sampling
+        state is left as it was (the stage's batches do not change)."""
+        state = data.state_dict()
+        batch = data.sample(n)
+        data.load_state_dict(state)
+        with torch.no_grad():
+            return self.query(batch)[keys.PROMPT_QUERY].mean(0)
 
     def register_skill(self, skill: str, skill_id: int) -> None:
         if self.pool_active:
@@ -417,6 +452,44 @@ class PPLNoPretrainStrategy(PPLStrategy):
     pretrain_prompts = False
 
 
+class PPLAlg1Strategy(PPLStrategy):
+    """PPL variant, Algorithm 1's reading ("update p and model parameters"): a lifelong stage
+    trains the new components and the backbone, the latter at ``train.lr_lifelong_backbone``.
+    Old skills' policies change with the backbone, so scoped BWT is no longer 0 by construction."""
+
+    name = "ppl_alg1"
+    pretrain_family = "ppl"
+
+    def setup_stage(self, stage: int, skill: str, skill_id: int, data: Any = None) -> ParamGroups:
+        groups = super().setup_stage(stage, skill, skill_id, data)
+        self.policy.requires_grad_(True)
+        return [*groups, {"params": list(self.policy.parameters()), "lr": self.cfg.train.lr_lifelong_backbone}]
+
+
+class PPLCrossStrategy(PPLStrategy):
+    """PPL variant: each layer's prompt also prefixes the cross-attention's condition tokens
+    (the observation and text), which the self-attention prefix never reaches; the pool's
+    prompts are twice ``prompt.prompt_length`` long (self half, cross half)."""
+
+    name = "ppl_xattn"
+    pretrain_family = "ppl_xattn"
+    prompt_targets = "self_cross"
+
+
+def initial_prompt_std(cfg: Config) -> float:
+    """Per-entry std of the pool's initial prompts for ``prompt.placement``: 0.02 unnormalised
+    before the projections (the earlier default), 1 before them with the LayerNorm (the tokens'
+    scale there; the norm makes the forward pass independent of it), and after them the RMS of
+    projected unit-variance tokens at the backbone's initialisation (weights N(0, 0.02^2), zero
+    biases: 0.02 sqrt(d_model))."""
+    placement = cfg.prompt.placement
+    if placement == "pre_proj_raw":
+        return 0.02
+    if placement == "pre_proj":
+        return 1.0
+    return 0.02 * cfg.policy.d_model ** 0.5
+
+
 class _PoolPrompt(TensorDictModuleBase):
     """Query network then prompt pool in ``mode``, as one module writing ``PROMPT`` (or nothing
     when the pool does not take part yet)."""
@@ -453,6 +526,8 @@ STRATEGIES: dict[str, type[Strategy]] = {
     "ppl": PPLStrategy,
     "ppl_text": PPLTextStrategy,
     "ppl_no_pretrain_prompts": PPLNoPretrainStrategy,
+    "ppl_alg1": PPLAlg1Strategy,
+    "ppl_xattn": PPLCrossStrategy,
 }
 assert set(STRATEGIES) == set(METHODS)
 

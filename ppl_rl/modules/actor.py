@@ -31,7 +31,8 @@ from ppl_rl.config import ConfigError, check_choice, check_float, check_int, con
 from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
 from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
-from ppl_rl.modules.transformer import PromptDiT
+from ppl_rl.modules.attention import PROMPT_PLACEMENTS
+from ppl_rl.modules.transformer import PROMPT_TARGETS, PromptDiT
 
 __all__ = ["EMA", "PREDICTION_TYPES", "DiffusionActor", "DiffusionPolicy", "DiffusionPolicyConfig",
            "check_policy_settings"]
@@ -115,6 +116,10 @@ class DiffusionPolicyConfig:
         prediction_type: ``"epsilon"`` or ``"sample"`` (:data:`PREDICTION_TYPES`). Defaults to
             ``"epsilon"``.
         clip_sample: clip predicted clean samples to ``[-1, 1]``. Defaults to ``True``.
+        prompt_placement: where prefix prompts join the attention, one of
+            :data:`~ppl_rl.modules.attention.PROMPT_PLACEMENTS`. Defaults to ``pre_proj``.
+        prompt_targets: ``self`` or ``self_cross``
+            (:data:`~ppl_rl.modules.transformer.PROMPT_TARGETS`). Defaults to ``self``.
 
     Example:
         >>> cfg = DiffusionPolicyConfig(state_dim=10, action_dim=4, text_dim=384)
@@ -144,6 +149,8 @@ class DiffusionPolicyConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "epsilon"
     clip_sample: bool = True
+    prompt_placement: str = "pre_proj"
+    prompt_targets: str = "self"
 
     def __post_init__(self) -> None:
         try:
@@ -153,6 +160,8 @@ class DiffusionPolicyConfig:
             check_policy_settings(self)
             check_choice("ffn", self.ffn, FFN_TYPES)
             check_choice("state_norm", self.state_norm, STATE_NORMS)
+            check_choice("prompt_placement", self.prompt_placement, PROMPT_PLACEMENTS)
+            check_choice("prompt_targets", self.prompt_targets, PROMPT_TARGETS)
         except ConfigError as err:
             # A plain ValueError: a bad module setting is the caller's bug (a user's bad setting
             # is refused earlier, by validate_config), so it must keep its traceback (ppl_rl.cli).
@@ -230,6 +239,8 @@ class DiffusionPolicy(nn.Module):
             ffn=c.ffn,
             n_experts=c.n_experts,
             moe_top_k=c.moe_top_k,
+            prompt_placement=c.prompt_placement,
+            prompt_targets=c.prompt_targets,
         )
         self.noise_scheduler = DDPMScheduler(
             num_train_timesteps=c.num_train_timesteps,

@@ -26,6 +26,8 @@ from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_WEIGHTS, SKILL_ID
 from ppl_rl.seeds import POOL_SEED_FACTOR
 
 POOL_MODES = ("open", "scoped")
+#: Initialisations of an expansion's components (:meth:`PrimitivePromptPool.expand`).
+NEW_COMPONENT_INITS = ("random", "query")
 
 
 def split_prompt(prompt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -203,8 +205,16 @@ class PrimitivePromptPool(TensorDictModuleBase):
         a = orthogonal_rows(n, self.query_dim, existing(self.A), g)
         return p.reshape(n, self.n_layers, self.prompt_length, self.embed_dim), k, a
 
-    def expand(self, n: int) -> None:
-        """Appends a chunk of ``n`` components, orthogonal to the existing ones.
+    def expand(self, n: int, prompt_init_std: float | None = None, query: torch.Tensor | None = None) -> None:
+        """Appends a chunk of ``n`` components.
+
+        By default (``query=None``) P, K and A are random and orthogonal to the existing ones
+        (CODA-Prompt), P at per-entry std ``prompt_init_std`` (default: the pool's). A random new
+        component starts with a weight ``cos(q * A_new, K_new)`` near 0 (about
+        ``1/sqrt(query_dim)``) against trained ones far from it. Given the mean ``query`` ``[Dq]``
+        of the skill the chunk is for, each new ``K_m`` starts at ``query * A_m`` (A still random
+        orthogonal), so that ``alpha_m = 1`` at that query, and each ``P_m`` at zero, so that the
+        mixed prompt, hence the policy, is at first the one before the expansion.
 
         New parameters are trainable; call :meth:`freeze_old` to freeze the others. Build the
         optimiser after expanding (new parameters are not in an existing optimiser).
@@ -212,6 +222,17 @@ class PrimitivePromptPool(TensorDictModuleBase):
         if int(n) < 1:
             raise ValueError(f"PrimitivePromptPool.expand: n must be >= 1, got {n}")
         p, k, a = self._new_chunk(int(n))
+        if prompt_init_std is not None:
+            if not prompt_init_std > 0:
+                raise ValueError(f"PrimitivePromptPool.expand: prompt_init_std must be > 0, got {prompt_init_std}")
+            p = p * (float(prompt_init_std) / self.prompt_init_std)
+        if query is not None:
+            query = query.detach().to("cpu", torch.float32).reshape(-1)
+            if query.shape != (self.query_dim,):
+                raise ValueError(f"PrimitivePromptPool.expand: query must be [{self.query_dim}], "
+                                 f"got {tuple(query.shape)}")
+            k = F.normalize(query * a, dim=-1)
+            p = torch.zeros_like(p)
         device = self.P[0].device if len(self.P) else torch.device("cpu")
         self.P.append(nn.Parameter(p.to(device)))
         self.K.append(nn.Parameter(k.to(device)))

@@ -26,8 +26,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ppl_rl.modules.attention import CrossAttention, PrefixSelfAttention
+from ppl_rl.modules.attention import CrossAttention, PrefixSelfAttention, prepend_prefix
 from ppl_rl.modules.moe import FeedForward, MoEFeedForward
+
+#: What a layer's prompt prefixes: the self-attention only, or the self- and cross-attention.
+PROMPT_TARGETS = ("self", "self_cross")
 
 __all__ = ["ConditionCache", "DiTDecoderLayer", "PromptDiT", "SinusoidalPosEmb"]
 
@@ -68,6 +71,9 @@ class DiTDecoderLayer(nn.Module):
         ffn_mult: hidden width of the feed-forward block in multiples of ``D``.
         n_experts: experts of the MoE feed-forward.
         moe_top_k: experts per token of the MoE feed-forward.
+        prompt_placement: where prompts join the attention
+            (:data:`~ppl_rl.modules.attention.PROMPT_PLACEMENTS`).
+        cross_prompt: the cross-attention takes a prefix prompt too.
 
     Example:
         >>> layer = DiTDecoderLayer(32, 4)
@@ -86,12 +92,16 @@ class DiTDecoderLayer(nn.Module):
         ffn_mult: int = 4,
         n_experts: int = 8,
         moe_top_k: int = 2,
+        prompt_placement: str = "pre_proj",
+        cross_prompt: bool = False,
     ) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(embed_dim)
-        self.self_attn = PrefixSelfAttention(embed_dim, n_heads, dropout=dropout, causal=causal)
+        self.self_attn = PrefixSelfAttention(embed_dim, n_heads, dropout=dropout, causal=causal,
+                                             prompt_placement=prompt_placement)
         self.norm2 = nn.LayerNorm(embed_dim)
-        self.cross_attn = CrossAttention(embed_dim, n_heads, dropout=dropout)
+        self.cross_attn = CrossAttention(embed_dim, n_heads, dropout=dropout, prompt_placement=prompt_placement,
+                                         with_prompt=cross_prompt)
         self.norm3 = nn.LayerNorm(embed_dim)
         if ffn == "mlp":
             self.ffn: nn.Module = FeedForward(embed_dim, ffn_mult * embed_dim, dropout)
@@ -131,7 +141,8 @@ class ConditionCache:
 
     Attributes:
         memory_kv: per layer, the cross-attention keys/values ``[B, H, Tc, Dh]`` of the
-            observation/text condition tokens (the diffusion-step token is added per step).
+            observation/text condition tokens, after their prefix prompt if any (the
+            diffusion-step token is added per step).
         prompt_kv: per layer, the projected prefix keys/values ``[B, H, Lp/2, Dh]`` or ``None``.
         batch_size: ``B``.
         step_kv: optional table ``{diffusion step: per-layer (k, v) [1, H, 1, Dh]}`` of the
@@ -163,6 +174,11 @@ class PromptDiT(nn.Module):
         ffn_mult: feed-forward hidden width in multiples of ``D``. Defaults to 4.
         n_experts: experts per MoE layer. Defaults to 8.
         moe_top_k: experts per token. Defaults to 2.
+        prompt_placement: where prompts join the attention, one of
+            :data:`~ppl_rl.modules.attention.PROMPT_PLACEMENTS`. Defaults to ``pre_proj``.
+        prompt_targets: ``"self"`` (default): a layer's prompt prefixes its self-attention over
+            the action tokens; ``"self_cross"``: its first half does, its second half prefixes
+            the cross-attention's condition tokens (``Lp`` then a multiple of 4).
 
     Example:
         >>> dit = PromptDiT(action_dim=4, horizon=16, n_cond_tokens=3, embed_dim=32, n_layers=2)
@@ -190,10 +206,16 @@ class PromptDiT(nn.Module):
         ffn_mult: int = 4,
         n_experts: int = 8,
         moe_top_k: int = 2,
+        prompt_placement: str = "pre_proj",
+        prompt_targets: str = "self",
     ) -> None:
         super().__init__()
         if n_cond_tokens < 0:
             raise ValueError(f"n_cond_tokens must be >= 0, got {n_cond_tokens}")
+        if prompt_targets not in PROMPT_TARGETS:
+            raise ValueError(f"unknown prompt_targets {prompt_targets!r}; valid: {PROMPT_TARGETS}")
+        self.prompt_placement = prompt_placement
+        self.prompt_targets = prompt_targets
         self.action_dim = action_dim
         self.horizon = horizon
         self.n_cond_tokens = n_cond_tokens
@@ -213,7 +235,8 @@ class PromptDiT(nn.Module):
         )
         self.drop = nn.Dropout(emb_dropout)
         self.layers = nn.ModuleList(
-            DiTDecoderLayer(embed_dim, n_heads, dropout, causal, ffn, ffn_mult, n_experts, moe_top_k)
+            DiTDecoderLayer(embed_dim, n_heads, dropout, causal, ffn, ffn_mult, n_experts, moe_top_k,
+                            prompt_placement=prompt_placement, cross_prompt=prompt_targets == "self_cross")
             for _ in range(n_layers)
         )
         self.ln_f = nn.LayerNorm(embed_dim)
@@ -250,7 +273,22 @@ class PromptDiT(nn.Module):
             )
         if prompt.shape[0] not in (1, batch):
             raise ValueError(f"prompt batch {prompt.shape[0]} does not match batch {batch}")
+        if self.prompt_targets == "self_cross" and prompt.shape[2] % 4:
+            raise ValueError(f"prompt_targets='self_cross' needs Lp divisible by 4 (self half, cross half; "
+                             f"keys and values each), got Lp={prompt.shape[2]}")
         return list(prompt.unbind(dim=1))
+
+    def _split_targets(self, prompts: list[Tensor | None]) -> tuple[list[Tensor | None], list[Tensor | None]]:
+        """Per layer, the self-attention prompt and the cross-attention prompt (``None``)."""
+        if self.prompt_targets == "self" or prompts[0] is None:
+            return prompts, [None] * len(prompts)
+        half = prompts[0].shape[1] // 2
+        return [p[:, :half] for p in prompts], [p[:, half:] for p in prompts]
+
+    def _prefixed_memory(self, memory_kv, cross_prompts):
+        """Cross-attention keys/values with each layer's condition prefix prepended."""
+        return [prepend_prefix(k, v, layer.cross_attn.project_prompt(p))[:2]
+                for layer, (k, v), p in zip(self.layers, memory_kv, cross_prompts)]
 
     def _timesteps(self, timestep: Tensor | int, batch: int, device: torch.device) -> Tensor:
         if not torch.is_tensor(timestep):
@@ -305,7 +343,9 @@ class PromptDiT(nn.Module):
         tokens = torch.cat([self.time_emb(t)[:, None], cond], dim=1)
         memory = self.cond_encoder(self._drop(tokens + self.cond_pos_emb))
         memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
-        return self._decode(self._embed_actions(sample), memory_kv, prompts=self._layer_prompts(prompt, b))
+        prompts, cross = self._split_targets(self._layer_prompts(prompt, b))
+        memory_kv = self._prefixed_memory(memory_kv, cross)
+        return self._decode(self._embed_actions(sample), memory_kv, prompts=prompts)
 
     def encode_condition(self, cond: Tensor, prompt: Tensor | None = None) -> ConditionCache:
         """Encode what depends on the observation only, once per action chunk.
@@ -321,9 +361,9 @@ class PromptDiT(nn.Module):
         b = cond.shape[0]
         memory = self.cond_encoder(self._drop(cond + self.cond_pos_emb[:, 1:]))
         memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
-        prompt_kv = [
-            layer.self_attn.project_prompt(p) for layer, p in zip(self.layers, self._layer_prompts(prompt, b))
-        ]
+        prompts, cross = self._split_targets(self._layer_prompts(prompt, b))
+        memory_kv = self._prefixed_memory(memory_kv, cross)
+        prompt_kv = [layer.self_attn.project_prompt(p) for layer, p in zip(self.layers, prompts)]
         return ConditionCache(memory_kv=memory_kv, prompt_kv=prompt_kv, batch_size=b)
 
     def denoise(self, sample: Tensor, timestep: Tensor | int, cache: ConditionCache) -> Tensor:

@@ -96,6 +96,107 @@ def test_ppl_trains_only_the_new_components(method):
     assert s.trainable_parameters() == cfg.prompt.m_new * per_component
 
 
+class _Windows:
+    """A stand-in for a stage's dataset: seeded batches with a sampling state."""
+
+    def __init__(self, cfg):
+        self.cfg, self.calls = cfg, 0
+
+    def sample(self, n):
+        self.calls += 1
+        return _batch(self.cfg)
+
+    def state_dict(self):
+        return {"calls": self.calls}
+
+    def load_state_dict(self, state):
+        self.calls = state["calls"]
+
+
+@pytest.mark.parametrize("placement", ["pre_proj", "post_proj", "pre_proj_raw"])
+def test_query_initialised_components_weigh_one_and_leave_the_policy_unchanged(placement):
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.new_init=query", f"prompt.placement={placement}"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    s.setup_pretrain()
+    s.register_skill("grasp_cube", 0)
+    s.modules.eval()
+    batch = _batch(cfg)
+    with torch.no_grad():
+        before = s.pool(s.query(batch.clone()), mode="open")[keys.PROMPT]
+    data = _Windows(cfg)
+    groups = s.setup_stage(1, "grasp_banana", 4, data=data)
+    assert data.calls == 0  # the stage's sampling state is left as it was
+    with torch.no_grad():
+        after = s.pool(s.query(batch.clone()), mode="open")
+    m = cfg.prompt.m_pre
+    # The batch is the data's (every window the same skill): its mean query gives weight 1.
+    q_mean = s.query(batch.clone())[keys.PROMPT_QUERY].mean(0)
+    alpha_new = torch.nn.functional.cosine_similarity(q_mean * s.pool.A[1], s.pool.K[1], dim=-1)
+    assert torch.allclose(alpha_new, torch.ones_like(alpha_new), atol=1e-5)
+    # Windows of random queries around that mean weigh well above a random component's ~0.1.
+    assert after[keys.PROMPT_WEIGHTS][:, m:].mean() > 0.4
+    assert torch.count_nonzero(s.pool.P[1]) == 0
+    assert torch.allclose(after[keys.PROMPT], before, atol=1e-6)  # P_new = 0: same prompt, same policy
+    with_grad, trainable = _grads(s, cfg, groups)
+    assert with_grad == {"pool.P.1"} and trainable == {f"pool.{x}.1" for x in ("P", "K", "A")}
+
+
+def test_post_proj_prompts_start_at_the_scale_of_the_projected_tokens():
+    from ppl_rl.modules.attention import projection_rms
+
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.placement=post_proj"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    attn = [layer.self_attn for layer in s.policy.model.layers]
+    rms = projection_rms(*(lin for a in attn for lin in (a.k_proj, a.v_proj)))
+    assert s.pool.P[0].std().item() == pytest.approx(rms, rel=0.1)
+    s.setup_pretrain()
+    s.register_skill("grasp_cube", 0)
+    with torch.no_grad():
+        for a in attn:
+            a.k_proj.weight.mul_(3.0)  # a trained backbone: other scales
+            a.v_proj.weight.mul_(3.0)
+    s.setup_stage(1, "grasp_banana", 4)
+    assert s.pool.P[1].std().item() == pytest.approx(3 * rms, rel=0.1)
+
+
+def test_alg1_variant_trains_the_new_components_and_the_backbone():
+    cfg, s = _strategy("ppl_alg1")
+    s.setup_pretrain()
+    s.register_skill("grasp_cube", 0)
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    with_grad, trainable = _grads(s, cfg, groups)
+    assert {f"pool.{x}.1" for x in ("P", "K", "A")} <= with_grad
+    assert any(n.startswith("policy.model") for n in with_grad)
+    assert not any(n.startswith(("pool.P.0", "pool.K.0", "query.")) for n in trainable)
+    assert {g["lr"] for g in groups} == {cfg.train.lr_lifelong, cfg.train.lr_lifelong_backbone}
+
+
+def test_cross_attention_variant_prompts_reach_the_condition_tokens():
+    cfg, s = _strategy("ppl_xattn")
+    assert s.pool.prompt_length == 2 * cfg.prompt.prompt_length
+    s.setup_pretrain()
+    s.register_skill("grasp_cube", 0)
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    with_grad, trainable = _grads(s, cfg, groups)
+    assert with_grad == trainable == {f"pool.{x}.1" for x in ("P", "K", "A")}
+    # The second half of every layer's prompt changes the output through the cross-attention only.
+    policy = s.policy.eval()
+    obs = _batch(cfg)
+    with torch.no_grad():
+        prompt = s.pool(s.query(obs.clone()))[keys.PROMPT]
+    lp = cfg.prompt.prompt_length
+    other = prompt.clone()
+    other[:, :, lp:] += torch.randn_like(other[:, :, lp:])
+    model = policy.model
+    x, t = torch.randn(B, cfg.policy.horizon, A), torch.full((B,), 5)
+    c = torch.randn(B, model.n_cond_tokens, cfg.policy.d_model)
+    with torch.no_grad():
+        out, out2 = model(x, t, c, prompt), model(x, t, c, other)
+        same_self = model.encode_condition(c, other).prompt_kv[0][0]
+    assert not torch.allclose(out, out2, atol=1e-4)
+    assert torch.equal(same_self, model.encode_condition(c, prompt).prompt_kv[0][0])
+
+
 def test_ppl_without_pretrained_prompts_starts_the_pool_at_the_first_new_skill():
     cfg, s = _strategy("ppl_no_pretrain_prompts")
     s.setup_pretrain()
@@ -190,7 +291,8 @@ def test_pretraining_families_and_strategy_lookup():
     from ppl_rl.lifelong.strategies import STRATEGIES, pretraining_kin, strategy_class
 
     assert pretraining_kin("er") == ["er", "multitask", "sequential", "lora"]
-    assert pretraining_kin("ppl") == ["ppl"] and pretraining_kin("moe") == ["moe"]
+    assert pretraining_kin("ppl") == ["ppl", "ppl_alg1"] and pretraining_kin("moe") == ["moe"]
+    assert pretraining_kin("ppl_xattn") == ["ppl_xattn"]  # another architecture
     families = {pretraining_settings({"method": m})["pretraining"] for m in ("multitask", "sequential", "er", "lora")}
     assert families == {"multitask"}
     assert pretraining_settings({"method": "gone"})["pretraining"] == "gone"  # a method no longer here

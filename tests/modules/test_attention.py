@@ -7,7 +7,13 @@ import math
 import pytest
 import torch
 
-from ppl_rl.modules.attention import CrossAttention, PrefixSelfAttention, prefix_causal_mask
+from ppl_rl.modules.attention import (
+    PROMPT_PLACEMENTS,
+    CrossAttention,
+    PrefixSelfAttention,
+    prefix_causal_mask,
+    projection_rms,
+)
 
 D, H, T = 32, 4, 16
 
@@ -18,14 +24,23 @@ def _heads(x: torch.Tensor) -> torch.Tensor:
 
 
 def _reference(attn: PrefixSelfAttention, x: torch.Tensor, prompt: torch.Tensor | None) -> torch.Tensor:
-    """Explicit concatenation of the prompt halves to the key/value inputs + manual softmax."""
+    """Explicit concatenation + manual softmax: the prompt halves (layer-normed for ``pre_proj``)
+    joined to the key/value inputs before the projections, or (``post_proj``) the raw halves
+    joined to the projected keys/values."""
     k_in, v_in = x, x
     n_prefix = 0
-    if prompt is not None and prompt.shape[1] > 0:
+    placement = attn.prompt_placement
+    if prompt is not None and prompt.shape[1] > 0 and placement != "post_proj":
         n_prefix = prompt.shape[1] // 2
-        k_in = torch.cat([prompt[:, :n_prefix], x], dim=1)
-        v_in = torch.cat([prompt[:, n_prefix:], x], dim=1)
+        p = torch.nn.functional.layer_norm(prompt, (D,), attn.prompt_norm.weight, attn.prompt_norm.bias) \
+            if placement == "pre_proj" else prompt
+        k_in = torch.cat([p[:, :n_prefix], x], dim=1)
+        v_in = torch.cat([p[:, n_prefix:], x], dim=1)
     q, k, v = _heads(attn.q_proj(x)), _heads(attn.k_proj(k_in)), _heads(attn.v_proj(v_in))
+    if prompt is not None and prompt.shape[1] > 0 and placement == "post_proj":
+        n_prefix = prompt.shape[1] // 2
+        k = torch.cat([_heads(prompt[:, :n_prefix]), k], dim=2)
+        v = torch.cat([_heads(prompt[:, n_prefix:]), v], dim=2)
     scores = q @ k.transpose(-1, -2) / math.sqrt(D // H)
     t = x.shape[1]
     allowed = torch.zeros(t, n_prefix + t, dtype=torch.bool)
@@ -49,7 +64,12 @@ def test_empty_prompt_equals_plain_attention(attn):
         assert torch.allclose(attn(x, prompt), plain, atol=1e-5)
 
 
-def test_prefix_attention_matches_manual_reference(attn):
+@pytest.mark.parametrize("placement", PROMPT_PLACEMENTS)
+def test_prefix_attention_matches_manual_reference(placement):
+    attn = PrefixSelfAttention(D, H, prompt_placement=placement).eval()
+    if attn.prompt_norm is not None:  # a trained norm, not the identity affine
+        torch.nn.init.normal_(attn.prompt_norm.weight)
+        torch.nn.init.normal_(attn.prompt_norm.bias)
     x, prompt = torch.randn(3, T, D), torch.randn(3, 8, D)
     out = attn(x, prompt)
     assert out.shape == x.shape
@@ -79,7 +99,7 @@ def test_first_token_depends_on_prompt_but_not_on_later_tokens(attn):
     out, out2 = attn(x, prompt), attn(x2, prompt)
     assert torch.allclose(out[:, 0], out2[:, 0], atol=1e-6)  # causal
     prompt2 = prompt.clone()
-    prompt2[:, 0] += 1.0  # a key prefix row
+    prompt2[:, 0] += torch.randn(D)  # a key prefix row (not a constant shift: the norm removes those)
     assert not torch.allclose(attn(x, prompt2)[:, 0], out[:, 0], atol=1e-4)  # sees the prefix
 
 
@@ -100,3 +120,33 @@ def test_cross_attention_matches_manual_reference():
     ref = ((q @ k.transpose(-1, -2) / math.sqrt(D // H)).softmax(-1) @ v).transpose(1, 2).reshape(2, T, D)
     assert torch.allclose(attn(x, mem), attn.out_proj(ref), atol=1e-5)
     assert torch.allclose(attn(x, memory_kv=attn.project_memory(mem)), attn(x, mem), atol=1e-6)
+
+
+@pytest.mark.parametrize("placement", PROMPT_PLACEMENTS)
+def test_cross_attention_prefix_matches_explicit_concatenation(placement):
+    attn = CrossAttention(D, H, prompt_placement=placement, with_prompt=True).eval()
+    x, mem, prompt = torch.randn(2, T, D), torch.randn(2, 5, D), torch.randn(2, 6, D)
+    half = 3
+    if placement == "post_proj":
+        k = torch.cat([_heads(prompt[:, :half]), _heads(attn.k_proj(mem))], dim=2)
+        v = torch.cat([_heads(prompt[:, half:]), _heads(attn.v_proj(mem))], dim=2)
+    else:
+        p = attn.prompt_norm(prompt) if placement == "pre_proj" else prompt
+        k = _heads(attn.k_proj(torch.cat([p[:, :half], mem], dim=1)))
+        v = _heads(attn.v_proj(torch.cat([p[:, half:], mem], dim=1)))
+    q = _heads(attn.q_proj(x))
+    ref = ((q @ k.transpose(-1, -2) / math.sqrt(D // H)).softmax(-1) @ v).transpose(1, 2).reshape(2, T, D)
+    out = attn(x, mem, prompt_kv=attn.project_prompt(prompt))
+    assert torch.allclose(out, attn.out_proj(ref), atol=1e-5)
+    assert not torch.allclose(out, attn(x, mem), atol=1e-3)
+    with pytest.raises(ValueError, match="without prompts"):
+        CrossAttention(D, H).project_prompt(prompt)
+
+
+def test_projection_rms_is_the_scale_of_projected_unit_tokens():
+    lin = torch.nn.Linear(64, 64)
+    torch.nn.init.normal_(lin.weight, std=0.02)
+    torch.nn.init.zeros_(lin.bias)
+    measured = lin(torch.randn(20000, 64)).square().mean().sqrt().item()
+    assert projection_rms(lin) == pytest.approx(measured, rel=0.03)
+    assert projection_rms(lin) == pytest.approx(0.02 * 64**0.5, rel=0.1)

@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The PPL probes of docs/PPL.md: changes and variants of PPL against today's, on two lifelong skills
+# (grasp_banana, place_cube_on_plate: the two weakest of the default run, FWT 0.50 and 0.36), the
+# default profile otherwise (2000 steps per skill, 2 FWT checkpoints, 50 episodes), seed 0.
+#
+#   bash docs/ppl/run_probes.sh <source> [name ...]     (no name: all, in this order)
+#   python docs/ppl/table.py runs/ppl12                  (the probe table)
+#
+# <source>: a finished default-profile PPL run (prompt.placement=pre_proj_raw) whose pre-training the
+# lifelong probes copy (pretrain_from); its demos must be under runs/ppl12/demos/. The placement
+# probes pre-train their own backbone (placement changes the architecture) at 3000 steps, all three
+# placements alike. Run one at a time on a quiet machine.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+py=${PY:-.venv/bin/python}
+source=$1; shift
+two=("data.lifelong_skills=[grasp_banana,place_cube_on_plate]" "prompt.modes=[scoped]")
+declare -A probe=(
+  # from the default run's pre-training (prompt.placement=pre_proj_raw)
+  [base]="method=ppl prompt.placement=pre_proj_raw pretrain_from=$source"
+  [query_init]="method=ppl prompt.placement=pre_proj_raw prompt.new_init=query pretrain_from=$source"
+  [alg1]="method=ppl_alg1 prompt.placement=pre_proj_raw pretrain_from=$source"
+  [alg1_query_init]="method=ppl_alg1 prompt.placement=pre_proj_raw prompt.new_init=query pretrain_from=$source"
+  [query_init_lr1e-2]="method=ppl prompt.placement=pre_proj_raw prompt.new_init=query train.lr_lifelong=1e-2 pretrain_from=$source"
+  # placements, each with its own 3000-step pre-training
+  [place_pre_proj_raw]="method=ppl prompt.placement=pre_proj_raw train.pretrain_steps=3000"
+  [place_pre_proj]="method=ppl prompt.placement=pre_proj train.pretrain_steps=3000"
+  [place_post_proj]="method=ppl prompt.placement=post_proj train.pretrain_steps=3000"
+  [xattn]="method=ppl_xattn prompt.placement=pre_proj_raw train.pretrain_steps=3000"
+)
+order=(base query_init alg1 alg1_query_init query_init_lr1e-2 place_pre_proj_raw place_pre_proj place_post_proj xattn)
+names=("$@"); [ ${#names[@]} -eq 0 ] && names=("${order[@]}")
+for name in "${names[@]}"; do
+  [ -n "${probe[$name]:-}" ] || { echo "unknown probe $name; valid: ${order[*]}" >&2; exit 2; }
+  # shellcheck disable=SC2086
+  MUJOCO_GL=egl $py recipes/ppl_continual.py "${two[@]}" run_dir=runs/ppl12/$name ${probe[$name]}
+done
