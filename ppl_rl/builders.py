@@ -14,16 +14,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.envs import CatFrames, Compose, InitTracker, TransformedEnv, UnsqueezeTransform
+from torchrl.envs import CatFrames, Compose, InitTracker, TransformedEnv, UnaryTransform, UnsqueezeTransform
 
 from ppl_rl import keys
-from ppl_rl.config import Config
+from ppl_rl.config import Config, policy_state_dims
 
 _STATE_STEP = (keys.OBSERVATION, "_state_step")
+_POLICY_STATE = (keys.OBSERVATION, "_policy_state")
+_IMAGE_STEP = (keys.OBSERVATION, "_image_step")
+
+
+def _take_dims(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
+    return x[..., list(dims)]
 
 
 def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_flow: bool = True,
@@ -33,7 +40,9 @@ def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_f
     ``InitTracker`` (``is_init``, which resets the actor's action queue), the optical-flow transform
     (``FLOW``; same backend and image size as the demonstrations), and a ``CatFrames`` history of
     the state (``STATE_HISTORY`` ``[n_obs_steps, S]``, the first frame repeated after a reset, as
-    the demonstration windows are padded).
+    the demonstration windows are padded); of the policy's part of the state only with
+    ``policy.state=proprio``. With ``policy.use_image``, a history of the agent-view image too
+    (``IMAGE_HISTORY`` ``[n_obs_steps, 3, H, W]``).
 
     Args:
         cfg: the experiment configuration (suite, image size, lighting, flow backend, n_obs_steps).
@@ -47,15 +56,28 @@ def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_f
     from ppl_rl.envs import make_env
     from ppl_rl.modules.flow import OpticalFlowTransform
 
+    use_image = cfg.policy.use_image
     env = make_env(suite=cfg.env.suite, skill=skill, image_size=cfg.env.image_size,
-                   lighting=lighting or cfg.env.lighting, render=render or with_flow, n_envs=n_envs)
+                   lighting=lighting or cfg.env.lighting, render=render or with_flow or use_image, n_envs=n_envs)
     transforms = [InitTracker()]
     if with_flow:
         transforms.append(OpticalFlowTransform(backend=cfg.data.flow_backend))
+    state = keys.STATE
+    dims = policy_state_dims(cfg)
+    if dims is not None:  # the policy's part of the state (the datasets keep the same dimensions)
+        transforms.append(UnaryTransform(in_keys=[keys.STATE], out_keys=[_POLICY_STATE],
+                                         fn=partial(_take_dims, dims=tuple(dims))))
+        state = _POLICY_STATE
+    n = cfg.policy.n_obs_steps
     transforms += [
-        UnsqueezeTransform(dim=-2, in_keys=[keys.STATE], out_keys=[_STATE_STEP]),
-        CatFrames(N=cfg.policy.n_obs_steps, dim=-2, in_keys=[_STATE_STEP], out_keys=[keys.STATE_HISTORY]),
+        UnsqueezeTransform(dim=-2, in_keys=[state], out_keys=[_STATE_STEP]),
+        CatFrames(N=n, dim=-2, in_keys=[_STATE_STEP], out_keys=[keys.STATE_HISTORY]),
     ]
+    if use_image:
+        transforms += [
+            UnsqueezeTransform(dim=-4, in_keys=[keys.IMAGE], out_keys=[_IMAGE_STEP]),
+            CatFrames(N=n, dim=-4, in_keys=[_IMAGE_STEP], out_keys=[keys.IMAGE_HISTORY]),
+        ]
     return TransformedEnv(env, Compose(*transforms))
 
 

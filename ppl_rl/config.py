@@ -34,6 +34,8 @@ METHODS = (
     "ppl_xattn",  # PPL variant: prompts also prefix the cross-attention's condition tokens
 )
 PROFILES = ("smoke", "default", "full", "gpu")
+#: What a policy's state holds (``policy.state``).
+POLICY_STATES = ("privileged", "proprio")
 #: Lifelong learning rate per method when ``train.lr_lifelong`` is unset. Measured on the earlier
 #: default profile (epsilon prediction, batch 32, 600 steps per skill), seed 0, from the same
 #: pre-trained checkpoints, grid {1e-3, 1e-2, 3e-2} for both (docs/RESULTS.md, section 3): PPL FWT
@@ -95,7 +97,13 @@ class PolicyConfig:
     n_heads: int = 4
     d_model: int = 128
     dropout: float = 0.0
+    #: The policy reads the agent-view image history (a spatial-softmax conv encoder, one token
+    #: per observation step) besides the state.
     use_image: bool = field(default=False, metadata=OUTSIDE_POLICY_MODULE)
+    #: What the policy's state holds: ``privileged`` (the whole simulator state, object poses
+    #: included) or ``proprio`` (the suite's proprioception only: gripper position and width on
+    #: the tabletop); ``proprio`` with ``use_image=true`` is the paper's observation.
+    state: str = field(default="privileged", metadata=OUTSIDE_POLICY_MODULE)
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
     #: What the denoiser predicts: ``sample`` (the clean action chunk) or ``epsilon`` (the noise).
@@ -465,6 +473,9 @@ def validate_config(cfg: Config) -> None:
     check_choice("policy.state_bounds", p.state_bounds, ("data_or_env", "data", "env"),
                  what="state normalisation range")
     check_float("policy.ema_decay", p.ema_decay, 0.0, 1.0, hi_open=True)
+    check_choice("policy.state", p.state, POLICY_STATES, what="policy state")
+    if p.state == "proprio" and suite.proprio_dims is None:
+        raise config_error("policy.state", p.state, f"suite {e.suite!r} does not name its proprioceptive dimensions")
 
     # --- prompt
     q = cfg.prompt
@@ -535,6 +546,16 @@ def lifelong_only_keys(cls: type = Config, prefix: str = "") -> tuple[str, ...]:
         elif dataclasses.is_dataclass(f.default_factory):
             keys += lifelong_only_keys(f.default_factory, f"{prefix}{f.name}.")
     return tuple(keys)
+
+
+def policy_state_dims(cfg: Config) -> list[int] | None:
+    """The stored state's dimensions the policy reads (``policy.state``): ``None`` for all of them
+    (``privileged``), the suite's ``proprio_dims`` for ``proprio``."""
+    if cfg.policy.state == "privileged":
+        return None
+    from ppl_rl.envs import get_suite
+
+    return list(get_suite(cfg.env.suite).proprio_dims)
 
 
 def policy_module_settings(policy: PolicyConfig) -> dict[str, Any]:

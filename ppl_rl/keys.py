@@ -67,6 +67,8 @@ ACTION_IS_PAD = ACTION_IS_PAD_KEY
 EXPERT_ACTION = "expert_action"
 #: Observation history for the diffusion actor, ``[n_obs_steps, S]``.
 STATE_HISTORY = (OBSERVATION, "state_history")
+#: Image history for a diffusion actor that reads images, uint8 ``[n_obs_steps, 3, H, W]``.
+IMAGE_HISTORY = (OBSERVATION, "image_history")
 
 # --- evaluation -----------------------------------------------------------
 #: Seed of the initial state of the running evaluation episode, int64 ``[1]``; written by

@@ -110,7 +110,7 @@ def test_eval_env_inputs_equal_training_windows(cfg, dataset):
                 window = training_window(dataset, episode, t)
                 assert torch.equal(window[keys.STATE_HISTORY], expected_history(dataset, episode, t)), where
                 assert bool(obs["is_init"]) == (t == 0), where
-                assert torch.equal(obs[keys.IMAGE], window[keys.IMAGE][-1]), f"{where}: image"
+                assert torch.equal(obs[keys.IMAGE], window[keys.IMAGE_HISTORY][-1]), f"{where}: image"
                 assert torch.equal(obs[keys.STATE], window[keys.STATE]), f"{where}: state"
                 assert obs[keys.STATE_HISTORY].shape == (cfg.policy.n_obs_steps, dataset.state_dim)
                 assert torch.equal(obs[keys.STATE_HISTORY], window[keys.STATE_HISTORY]), f"{where}: history"
@@ -172,3 +172,41 @@ def test_policy_text_embedding_equals_the_datasets(cfg, dataset):
     # Batched: each element's instruction embeds to the same vector.
     batch = torch.stack([obs, obs]).clone()
     assert torch.equal(text(batch)[keys.TEXT_EMBEDDING], window[keys.TEXT_EMBEDDING].expand(2, -1))
+
+
+def test_proprio_image_policy_inputs_equal_training_windows_and_hold_no_object_state(cfg, dataset):
+    # policy.state=proprio, policy.use_image=true: the paper's observation (proprioception, image,
+    # instruction). The env's policy inputs equal the windows of a dataset built as the run builds
+    # it, and nothing the policy reads holds an object pose.
+    from ppl_rl.config import policy_state_dims
+    from ppl_rl.lifelong.strategies import make_strategy
+
+    pcfg = load_config(["profile=smoke", f"env.image_size={SIZE}", "policy.use_image=true", "policy.state=proprio"])
+    dims = policy_state_dims(pcfg)
+    assert dims == [0, 1, 2, 3]
+    ds = DemoDataset.from_folder(dataset.path, n_obs_steps=pcfg.policy.n_obs_steps, horizon=pcfg.policy.horizon,
+                                 seed=0, with_image=True, state_dims=dims)
+    assert ds.state_dim == 4 and torch.equal(ds.stats()[keys.STATE]["max"], dataset.stats()[keys.STATE]["max"][dims])
+    env = make_policy_env(pcfg, SKILL, with_flow=True, render=False)
+    try:
+        for t, obs in replay(env, ds, 0):
+            window = training_window(ds, 0, t)
+            where = f"step {t}"
+            assert torch.equal(obs[keys.STATE_HISTORY], window[keys.STATE_HISTORY]), f"{where}: history"
+            assert torch.equal(obs[keys.IMAGE_HISTORY], window[keys.IMAGE_HISTORY]), f"{where}: images"
+            assert torch.equal(obs[keys.STATE_HISTORY][-1], obs[keys.STATE][dims]), where
+    finally:
+        env.close()
+    stats = {k: v for k, v in ds.stats().items()}
+    s = make_strategy(pcfg, ds.state_dim, ds.action_dim, 32, stats)
+    s.setup_pretrain()
+    s.register_skill(SKILL, 0)
+    from ppl_rl.modules.text import TextEmbedding
+
+    policy = s.eval_policy(TextEmbedding(encoder="tiny-clip", tiny_dim=32), SKILL, 0, mode="scoped", seed=0)
+    read = set(policy.in_keys)
+    assert keys.IMAGE_HISTORY in read and keys.STATE_HISTORY in read
+    assert not read & {keys.STATE, keys.IMAGE}, read  # the whole state (object poses) is never read
+    assert s.policy.config.state_dim == 4 and s.policy.image_encoder is not None
+    loss = s.loss(ds.sample(4).set(keys.TEXT_EMBEDDING, torch.zeros(4, 32)))["loss_diffusion"]
+    assert torch.isfinite(loss)

@@ -45,6 +45,7 @@ from ppl_rl.keys import (
     EXPERT_ACTION,
     FLOW,
     IMAGE,
+    IMAGE_HISTORY,
     SKILL_ID,
     STATE,
     STATE_HISTORY,
@@ -121,7 +122,8 @@ class DemoDataset:
         suite: suite name (the folder level above the skill). Defaults to ``"tabletop"``.
         seed: seed of the sampling generator; ``None`` draws one from torch's global generator
             (so a globally seeded program stays reproducible).
-        with_image: also return ``IMAGE`` ``[B, n_obs_steps, 3, H, W]`` (uint8). Defaults to False.
+        with_image: also return ``IMAGE_HISTORY`` ``[B, n_obs_steps, 3, H, W]`` (uint8). Defaults
+            to False.
         verify: check the arrays' sha256 against ``meta.json`` when opening. Defaults to True.
         pad_action: ``"hold"`` (zero motion, gripper kept; default) or ``"repeat"`` (repeat the
             last action) for action steps past the end of an episode.
@@ -130,6 +132,9 @@ class DemoDataset:
         action_label: ``"executed"`` (default; the noisy actions the expert executed) or
             ``"clean"`` (its intended actions before the noise, DART-style; the demos must store
             ``EXPERT_ACTION``). Statistics are computed over the chosen labels.
+        state_dims: the stored state's dimensions to keep, in order (e.g. the suite's
+            ``proprio_dims`` for a policy without privileged object state); ``STATE``,
+            ``STATE_HISTORY`` and the statistics then hold only those. ``None`` (default): all.
 
     Raises:
         DemoDatasetError: the folder is missing, incomplete, corrupted or of another format.
@@ -156,11 +161,12 @@ class DemoDataset:
         pad_action: str = "hold",
         with_flow: bool = True,
         action_label: str = "executed",
+        state_dims: Sequence[int] | None = None,
     ):
         data, meta = open_demo_folder(skill_dir(root, suite, skill), verify=verify)
         self.path: Path | None = skill_dir(root, suite, skill)
         self._setup(data, meta, n_obs_steps, horizon, text_encoder, device, seed, with_image, pad_action,
-                    with_flow=with_flow, action_label=action_label)
+                    with_flow=with_flow, action_label=action_label, state_dims=state_dims)
 
     @classmethod
     def from_folder(cls, path: str | os.PathLike, **kwargs) -> DemoDataset:
@@ -181,7 +187,8 @@ class DemoDataset:
         return self
 
     def _setup(self, data, meta, n_obs_steps=2, horizon=16, text_encoder=None, device="cpu", seed=None,
-               with_image=False, pad_action="hold", text_embedding=None, with_flow=True, action_label="executed"):
+               with_image=False, pad_action="hold", text_embedding=None, with_flow=True, action_label="executed",
+               state_dims=None):
         if n_obs_steps < 1 or horizon < 1:
             raise ValueError(f"DemoDataset: n_obs_steps and horizon must be >= 1, got {n_obs_steps}, {horizon}")
         if pad_action not in PAD_ACTIONS:
@@ -208,6 +215,13 @@ class DemoDataset:
         # Small columns are read into memory once: every batch touches them. Images and flow
         # stay memory-mapped and are read per batch.
         self._state = _plain(data.get(STATE))
+        self.state_dims = None if state_dims is None else [int(i) for i in state_dims]
+        if self.state_dims is not None:
+            full = self._state.shape[-1]
+            if not self.state_dims or min(self.state_dims) < 0 or max(self.state_dims) >= full:
+                raise ValueError(f"DemoDataset: state_dims must index the stored state [{full}], "
+                                 f"got {self.state_dims}")
+            self._state = self._state[:, self.state_dims].contiguous()
         self._action = _plain(data.get(label_key))
         self._skill_id = _plain(data.get(SKILL_ID))
         self._step = _plain(data.get(STEP))
@@ -281,7 +295,7 @@ class DemoDataset:
             TensorDict ``[B]`` with ``STATE_HISTORY`` ``[B, n_obs, S]``, ``STATE`` ``[B, S]``,
             ``FLOW`` float32 ``[B, 2, H, W]`` (last observation step), ``ACTION``
             ``[B, horizon, A]``, ``ACTION_IS_PAD`` bool ``[B, horizon]``, ``SKILL_ID`` ``[B]``,
-            ``EPISODE``/``STEP`` ``[B]`` (of the last observation step), optional ``IMAGE``
+            ``EPISODE``/``STEP`` ``[B]`` (of the last observation step), optional ``IMAGE_HISTORY``
             ``[B, n_obs, 3, H, W]`` and ``TEXT_EMBEDDING`` ``[B, Dt]``.
         """
         if batch_size < 1:
@@ -316,7 +330,7 @@ class DemoDataset:
             # Memory-mapped and 16 kB a window at 64 px: read only for policies that use it.
             out[FLOW] = self._flow[last].float()
         if self.with_image:
-            out[IMAGE] = self._image[obs_idx]
+            out[IMAGE_HISTORY] = self._image[obs_idx]
         if self.text_embedding is not None:
             out[TEXT_EMBEDDING] = self.text_embedding.expand(b, -1)
         td = TensorDict(out, batch_size=[b])
@@ -361,7 +375,7 @@ class DemoDataset:
 
 def _setup_kwargs(kwargs: dict) -> dict:
     allowed = {"n_obs_steps", "horizon", "text_encoder", "device", "seed", "with_image", "pad_action",
-               "text_embedding", "with_flow", "action_label"}
+               "text_embedding", "with_flow", "action_label", "state_dims"}
     bad = set(kwargs) - allowed
     if bad:
         raise TypeError(f"unexpected keyword arguments {sorted(bad)}; valid: {sorted(allowed)}")
@@ -527,7 +541,8 @@ def make_replay_subset(dataset: DemoDataset, max_episodes: int, seed: int = 0) -
     return DemoDataset.from_tensordict(
         data, meta, n_obs_steps=dataset.n_obs_steps, horizon=dataset.horizon, device=dataset.device,
         seed=int(torch.randint(0, 2**62, (1,), generator=g)), with_image=dataset.with_image,
-        with_flow=dataset.with_flow, action_label=dataset.action_label, pad_action=dataset.pad_action, text_embedding=dataset.text_embedding,
+        with_flow=dataset.with_flow, action_label=dataset.action_label, pad_action=dataset.pad_action,
+        text_embedding=dataset.text_embedding, state_dims=dataset.state_dims,
     )
 
 

@@ -23,6 +23,8 @@ MAX_LEAD = 0.03
 #: Size of the state vector: gripper pos (3), width (1), 5 objects x (pos 3 + yaw sin/cos 2),
 #: drawer opening (1), button displacement (1).
 STATE_DIM = 4 + 5 * len(scene.OBJECTS) + 2
+#: The proprioceptive part of the state: gripper position (3) and width (1).
+PROPRIO_DIMS = (0, 1, 2, 3)
 
 
 def state_bounds() -> tuple[np.ndarray, np.ndarray]:

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ppl_rl.envs.sim import PROPRIO_DIMS as TABLETOP_PROPRIO_DIMS
 from ppl_rl.envs.sim import state_bounds as tabletop_state_bounds
 from ppl_rl.envs.skills import SkillSpec, tabletop_skills
 
@@ -29,6 +30,9 @@ class Suite:
     skills: list[SkillSpec] = field(default_factory=list)
     #: ``() -> (low, high)``: the range of every state dimension in the suite's scene.
     state_bounds: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None
+    #: The state dimensions that are proprioception (the robot's own; no object pose), read by a
+    #: policy with ``policy.state=proprio``; ``None``: the suite does not say.
+    proprio_dims: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         for i, s in enumerate(self.skills):
@@ -62,6 +66,8 @@ class Suite:
 
 
 _SUITES = {"tabletop": (tabletop_skills, tabletop_state_bounds)}
+#: Proprioceptive state dimensions per suite (tabletop: gripper position and width).
+_PROPRIO_DIMS = {"tabletop": TABLETOP_PROPRIO_DIMS}
 
 
 def list_suites() -> list[str]:
@@ -78,4 +84,4 @@ def get_suite(name: str) -> Suite:
     if name not in _SUITES:
         raise KeyError(f"Unknown suite {name!r}; valid suites are {list_suites()}.")
     skills, bounds = _SUITES[name]
-    return Suite(name, skills(), state_bounds=bounds)
+    return Suite(name, skills(), state_bounds=bounds, proprio_dims=_PROPRIO_DIMS.get(name))

@@ -12,7 +12,7 @@ from typing import Any
 import torch
 
 from ppl_rl import keys
-from ppl_rl.config import Config
+from ppl_rl.config import Config, policy_state_dims
 from ppl_rl.seeds import DATASET_SEED_FACTOR, PROBE_SEED
 
 
@@ -99,6 +99,7 @@ class SkillData:
                 text_encoder=self.text, suite=self.cfg.env.suite,
                 seed=self.cfg.seed * DATASET_SEED_FACTOR + self.skill_ids[skill],
                 with_flow=self.with_flow, action_label=self.cfg.data.action_label,
+                with_image=self.cfg.policy.use_image, state_dims=policy_state_dims(self.cfg),
             )
         return self._datasets[skill]
 
@@ -110,7 +111,8 @@ class SkillData:
 
             ds = DemoDataset(self.root, skill, n_obs_steps=self.cfg.policy.n_obs_steps,
                              horizon=self.cfg.policy.horizon, text_encoder=self.text, suite=self.cfg.env.suite,
-                             seed=PROBE_SEED, verify=False, with_flow=self.with_flow)
+                             seed=PROBE_SEED, verify=False, with_flow=self.with_flow,
+                             with_image=self.cfg.policy.use_image, state_dims=policy_state_dims(self.cfg))
             self._probes[skill] = ds.sample(self.PROBE_WINDOWS)
         return self._probes[skill].clone()
 
@@ -136,6 +138,9 @@ class SkillData:
         mode = self.cfg.policy.state_bounds
         if mode in ("env", "data_or_env"):
             lo, hi = (torch.from_numpy(b) for b in suite.state_bounds())
+            dims = policy_state_dims(self.cfg)
+            if dims is not None:
+                lo, hi = lo[dims], hi[dims]
             if mode == "data_or_env":
                 d_lo, d_hi = stats[keys.STATE]["min"].float(), stats[keys.STATE]["max"].float()
                 narrow = (d_hi - d_lo) < self.CONSTANT_SPAN * (hi - lo)

@@ -85,6 +85,7 @@ class Strategy:
                 moe_top_k=cfg.baseline.moe_top_k,
                 prompt_placement=cfg.prompt.placement,
                 prompt_targets=self.prompt_targets,
+                image_shape=(3, cfg.env.image_size, cfg.env.image_size) if cfg.policy.use_image else None,
                 **policy_module_settings(cfg.policy),
             )
         )

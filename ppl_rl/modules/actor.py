@@ -28,7 +28,7 @@ from torch import Tensor, nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from ppl_rl.config import ConfigError, check_choice, check_float, check_int, config_error
-from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
+from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE_HISTORY, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
 from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
 from ppl_rl.modules.attention import PROMPT_PLACEMENTS
@@ -105,7 +105,7 @@ class DiffusionPolicyConfig:
         ffn: ``"mlp"`` or ``"moe"`` (MoE baseline). Defaults to ``"mlp"``.
         n_experts: MoE experts. Defaults to 8.
         moe_top_k: experts per token. Defaults to 2.
-        image_shape: ``(C, H, W)`` to add image tokens from :data:`~ppl_rl.keys.IMAGE`
+        image_shape: ``(C, H, W)`` to add image tokens from :data:`~ppl_rl.keys.IMAGE_HISTORY`
             (``[B, n_obs_steps, C, H, W]``), or ``None`` (state only). Defaults to ``None``.
         n_keypoints: spatial-softmax keypoints of the image encoder. Defaults to 32.
         state_norm: ``"min_max"`` or ``"mean_std"`` for the state (actions are always
@@ -263,7 +263,7 @@ class DiffusionPolicy(nn.Module):
         if self.text_proj is not None:
             keys.append(TEXT_EMBEDDING)
         if self.image_encoder is not None:
-            keys.append(IMAGE)
+            keys.append(IMAGE_HISTORY)
         return keys
 
     def set_normalization_stats(self, stats: Mapping) -> None:
@@ -293,10 +293,10 @@ class DiffusionPolicy(nn.Module):
             )
         tokens = [self.state_encoder(self.normalizer.normalize("state", state.to(self.device).float()))]
         if self.image_encoder is not None:
-            img = _get(obs, IMAGE, f"[B, {c.n_obs_steps}, *{c.image_shape}]")
+            img = _get(obs, IMAGE_HISTORY, f"[B, {c.n_obs_steps}, *{c.image_shape}]")
             if img.shape[1:] != (c.n_obs_steps, *c.image_shape):
                 raise ValueError(
-                    f"{IMAGE!r} must be [B, {c.n_obs_steps}, *{c.image_shape}], got {tuple(img.shape)}"
+                    f"{IMAGE_HISTORY!r} must be [B, {c.n_obs_steps}, *{c.image_shape}], got {tuple(img.shape)}"
                 )
             tokens.append(self.image_encoder(img.to(self.device)))
         if self.text_proj is not None:
@@ -381,7 +381,7 @@ class DiffusionActor(TensorDictModuleBase):
     """TensorDict actor with an action queue over :class:`DiffusionPolicy` chunks.
 
     Reads :data:`~ppl_rl.keys.STATE_HISTORY`, :data:`~ppl_rl.keys.TEXT_EMBEDDING` (when the
-    policy uses text), :data:`~ppl_rl.keys.IMAGE` (when it uses images) and, without a
+    policy uses text), :data:`~ppl_rl.keys.IMAGE_HISTORY` (when it uses images) and, without a
     ``prompt_module``, an optional :data:`~ppl_rl.keys.PROMPT`; writes
     :data:`~ppl_rl.keys.ACTION_CHUNK` ``[*B, horizon, A]`` (the chunk being executed) and
     :data:`~ppl_rl.keys.ACTION` ``[*B, A]``. Works on unbatched env steps and on batched ones.

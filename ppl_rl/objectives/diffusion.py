@@ -11,7 +11,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from ppl_rl.keys import ACTION, IMAGE, PROMPT, STATE_HISTORY, TEXT_EMBEDDING
+from ppl_rl.keys import ACTION, IMAGE_HISTORY, PROMPT, STATE_HISTORY, TEXT_EMBEDDING
 from ppl_rl.modules.actor import DiffusionPolicy
 
 __all__ = ["DiffusionLoss"]
@@ -65,7 +65,7 @@ class DiffusionLoss(LossModule):
         action: NestedKey = ACTION
         state_history: NestedKey = STATE_HISTORY
         text_embedding: NestedKey = TEXT_EMBEDDING
-        image: NestedKey = IMAGE
+        image: NestedKey = IMAGE_HISTORY
         prompt: NestedKey = PROMPT
 
     default_keys = _AcceptedKeys
@@ -136,7 +136,7 @@ class DiffusionLoss(LossModule):
         if self.policy.text_proj is not None:
             batch[TEXT_EMBEDDING] = tensordict.get(keys.text_embedding)
         if self.policy.image_encoder is not None:
-            batch[IMAGE] = tensordict.get(keys.image)
+            batch[IMAGE_HISTORY] = tensordict.get(keys.image)
         out = self.policy.compute_loss(batch, prompt=prompt)
 
         result = {"loss_diffusion": out["loss"]}

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from ppl_rl.config import ConfigError
-from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
+from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE_HISTORY, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
 from ppl_rl.modules.actor import EMA, DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
 from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
@@ -118,7 +118,7 @@ def test_policy_with_images_and_missing_keys():
     obs = _obs(2)
     with pytest.raises(KeyError, match="image"):
         policy.predict_chunk(obs)
-    obs[IMAGE] = torch.randint(0, 255, (2, 2, 3, 32, 32), dtype=torch.uint8)
+    obs[IMAGE_HISTORY] = torch.randint(0, 255, (2, 2, 3, 32, 32), dtype=torch.uint8)
     assert policy.predict_chunk(obs).shape == (2, 16, A)
     with pytest.raises(KeyError, match="text_embedding"):
         _policy().predict_chunk(TensorDict({STATE_HISTORY: torch.randn(2, 2, S)}, [2]))
