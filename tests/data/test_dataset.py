@@ -22,6 +22,7 @@ from ppl_rl.keys import (
     EPISODE,
     FLOW,
     IMAGE,
+    IMAGE_HISTORY,
     SKILL_ID,
     STATE,
     STATE_HISTORY,
@@ -43,13 +44,13 @@ def test_sample_shapes(demo_root):
     assert b[STATE_HISTORY].shape == (8, 2, STATE_DIM)
     assert b[STATE].shape == (8, STATE_DIM)
     assert b[FLOW].shape == (8, 2, SIZE, SIZE) and b[FLOW].dtype == torch.float32
-    assert b[IMAGE].shape == (8, 2, 3, SIZE, SIZE) and b[IMAGE].dtype == torch.uint8
+    assert b[IMAGE_HISTORY].shape == (8, 2, 3, SIZE, SIZE) and b[IMAGE_HISTORY].dtype == torch.uint8
     assert b[ACTION].shape == (8, 4, ACTION_DIM)
     assert b[ACTION_IS_PAD].shape == (8, 4)
     assert b[SKILL_ID].shape == (8,) and (b[SKILL_ID] == 0).all()
     assert TEXT_EMBEDDING not in b
     assert len(ds) == sum(LENGTHS) and ds.n_episodes == 3
-    assert IMAGE not in DemoDataset(demo_root, "grasp_cube", seed=0).sample(2).keys(True)
+    assert IMAGE_HISTORY not in DemoDataset(demo_root, "grasp_cube", seed=0).sample(2).keys(True)
 
 
 @pytest.mark.parametrize("pad_action", ["hold", "repeat"])
@@ -65,7 +66,7 @@ def test_windows_match_stored_steps(demo_root, pad_action):
         obs_steps = [min(max(s, 0), n - 1) for s in range(t - n_obs + 1, t + 1)]  # first obs repeated
         assert torch.equal(b[STATE_HISTORY][i], ep[STATE][obs_steps])
         assert torch.equal(b[STATE][i], ep[STATE][t])
-        assert torch.equal(b[IMAGE][i], ep[IMAGE][obs_steps])
+        assert torch.equal(b[IMAGE_HISTORY][i], ep[IMAGE][obs_steps])
         torch.testing.assert_close(b[FLOW][i], ep[FLOW][t], rtol=0, atol=1e-3)
         for k in range(horizon):
             s = t + k
@@ -170,6 +171,16 @@ def test_multi_skill_rejects_mismatched_windows(demo_root):
     b = DemoDataset(demo_root, "open_drawer", horizon=8, seed=0)
     with pytest.raises(ValueError, match="horizon differs"):
         MultiSkillDataset.from_datasets([a, b])
+
+
+def test_state_dims_select_the_policy_state(demo_root):
+    full = DemoDataset(demo_root, "grasp_cube", seed=0)
+    part = DemoDataset(demo_root, "grasp_cube", seed=0, state_dims=[0, 2])
+    a, b = full.sample(16), part.sample(16)
+    assert torch.equal(b[STATE_HISTORY], a[STATE_HISTORY][..., [0, 2]]) and torch.equal(b[STATE], a[STATE][:, [0, 2]])
+    assert torch.equal(part.stats()[STATE]["mean"], full.stats()[STATE]["mean"][[0, 2]])
+    with pytest.raises(ValueError, match="state_dims must index"):
+        DemoDataset(demo_root, "grasp_cube", seed=0, state_dims=[0, STATE_DIM])
 
 
 def test_reseeded_mix_does_not_depend_on_earlier_use(demo_root):
