@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The PPL probes of docs/PPL.md: changes and variants of PPL against today's, on two lifelong skills
 # (grasp_banana, place_cube_on_plate: the two weakest of the default run, FWT 0.50 and 0.36), the
-# default profile otherwise (2000 steps per skill, 2 FWT checkpoints, 50 episodes), seed 0.
+# default profile otherwise (2000 steps per skill as when the source ran, 2 FWT checkpoints, 50
+# episodes), seed 0.
 #
 #   bash docs/ppl/run_probes.sh <source> [name ...]     (no name: all, in this order)
 #   python docs/ppl/table.py runs/ppl12                  (the probe table)
@@ -14,14 +15,16 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 py=${PY:-.venv/bin/python}
 source=$1; shift
-two=("data.lifelong_skills=[grasp_banana,place_cube_on_plate]" "prompt.modes=[scoped]")
+two=("data.lifelong_skills=[grasp_banana,place_cube_on_plate]" "prompt.modes=[scoped]" train.lifelong_steps=2000)
+# the source's pre-training settings (the default profile's when it ran)
+copy="prompt.placement=pre_proj_raw train.pretrain_steps=10000 pretrain_from=$source"
 declare -A probe=(
   # from the default run's pre-training (prompt.placement=pre_proj_raw)
-  [base]="method=ppl prompt.placement=pre_proj_raw pretrain_from=$source"
-  [query_init]="method=ppl prompt.placement=pre_proj_raw prompt.new_init=query pretrain_from=$source"
-  [alg1]="method=ppl_alg1 prompt.placement=pre_proj_raw pretrain_from=$source"
-  [alg1_query_init]="method=ppl_alg1 prompt.placement=pre_proj_raw prompt.new_init=query pretrain_from=$source"
-  [query_init_lr1e-2]="method=ppl prompt.placement=pre_proj_raw prompt.new_init=query train.lr_lifelong=1e-2 pretrain_from=$source"
+  [base]="method=ppl $copy"
+  [query_init]="method=ppl prompt.new_init=query $copy"
+  [alg1]="method=ppl_alg1 $copy"
+  [alg1_query_init]="method=ppl_alg1 prompt.new_init=query $copy"
+  [query_init_lr1e-2]="method=ppl prompt.new_init=query train.lr_lifelong=1e-2 $copy"
   # placements, each with its own 3000-step pre-training
   [place_pre_proj_raw]="method=ppl prompt.placement=pre_proj_raw train.pretrain_steps=3000"
   [place_pre_proj]="method=ppl prompt.placement=pre_proj train.pretrain_steps=3000"
