@@ -1,14 +1,11 @@
-"""End-to-end runs of the smoke profile: PPL and a baseline, scoped BWT, kill-and-resume."""
+"""End-to-end runs of the smoke profile: PPL and a baseline, scoped BWT, resume after a kill between a
+phase's final checkpoint and its done mark (kills mid-phase: test_resume.py, on the fast configuration)."""
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -100,11 +97,18 @@ def test_baseline_smoke_end_to_end(workdir):
     _check_digests(results, "open", expect_equal=True)
 
 
+def _folder_snapshot(run_dir: Path) -> dict[str, tuple[int, bytes]]:
+    """Every file of ``run_dir``: modification time (ns) and contents."""
+    return {str(p.relative_to(run_dir)): (p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(run_dir.rglob("*")) if p.is_file()}
+
+
 def test_finished_run_is_returned_not_recomputed(ppl_results, workdir):
     cfg = load_config([*SMOKE, "method=ppl", f"run_dir={workdir / 'ppl'}"])
-    t0 = time.perf_counter()
+    before = _folder_snapshot(workdir / "ppl")
     again = _run(cfg)
-    assert time.perf_counter() - t0 < 30
+    # Nothing was recomputed: no journal entry, checkpoint or output was written again.
+    assert _folder_snapshot(workdir / "ppl") == before
     assert _comparable(again) == _comparable(json.loads(json.dumps(ppl_results)))
 
 
@@ -140,38 +144,6 @@ def test_pretraining_of_another_kind_is_not_copied(ppl_results, workdir, overrid
     cfg = load_config([*SMOKE, f"pretrain_from={workdir / 'nowhere'}", f"run_dir={workdir / 'refused_missing'}"])
     with pytest.raises(FileNotFoundError, match="nowhere"):
         _run(cfg, stop_after="pretrain")
-
-
-def test_killed_run_resumes_to_identical_results(ppl_results, workdir):
-    run_dir = workdir / "ppl_killed"
-    args = [*SMOKE, "method=ppl", f"run_dir={run_dir}", "quiet=true"]
-    # Same thread count as this process: CPU reductions (and so the bits) depend on it.
-    import torch
-
-    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS=str(torch.get_num_threads()))
-    proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "ppl_continual.py"), *args], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    state = run_dir / "state.json"
-    deadline = time.monotonic() + 600
-    try:
-        # Kill in the middle of the first lifelong stage: after its first segment checkpoint.
-        while time.monotonic() < deadline and proc.poll() is None:
-            if state.exists() and "stage1/seg0" in state.read_text():
-                break
-            time.sleep(0.05)
-        assert proc.poll() is None, "the run finished before it could be killed"
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    assert not (run_dir / "results.json").exists()
-    cfg = load_config(args[:-1])
-    resumed = _run(cfg)
-    assert _comparable(resumed)["lifelong"] == _comparable(ppl_results)["lifelong"]
-    assert _comparable(resumed)["pretrain"] == _comparable(ppl_results)["pretrain"]
-    assert [s["trainable_parameters"] for s in resumed["stages"]] == [
-        s["trainable_parameters"] for s in ppl_results["stages"]]
 
 
 def _journal_up_to(run_dir: Path, phase: str) -> None:

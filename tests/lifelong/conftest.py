@@ -1,0 +1,184 @@
+"""The fast lifelong configuration on which policies succeed on some episodes, and its runs.
+
+The ``smoke`` profile trains too little for any episode to succeed: every success rate is 0.0, so
+a wrong resume (``best_segment`` always 0), or an old skill that acts differently, is invisible in
+its results. :data:`FAST` adds, by overrides only, easy skills, more steps and evaluation episodes
+so that success rates are neither all 0 nor all 1 and the kept FWT checkpoint is not always the
+first. The runs are made once per test session (:func:`fast_run`) and shared by
+``test_resume.py`` and ``test_retention.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+#: The fast configuration: the smoke model and budget scale, on the skills it learns in seconds
+#: (press_button, close_drawer: fixed or nearly fixed targets) at a higher backbone learning rate,
+#: with more steps and evaluation episodes. Measured on this 2-core CPU (seed 0; successes out of
+#: 8 episodes; ``time .venv/bin/python recipes/ppl_continual.py <FAST> method=<m> run_dir=...``
+#: with the demos collected, 8 + 6 episodes per skill, about 9 s once):
+#:
+#: ====== ==================================  ==========================  ==========================  ======
+#: method pre-training press_button/close      FWT push_pot_handle (seg)   FWT open_drawer (seg)       wall
+#: ====== ==================================  ==========================  ==========================  ======
+#: lora   3 / 8 (backbone, shared with er)     1, 5 (best segment 1)       0, 0                        22 s
+#: er     (copied from lora: pretrain_from)    3, 0                        0, 0                        16 s
+#: ppl    4 / 6 (scoped)                       0, 0                        0, 0                        33 s
+#: ====== ==================================  ==========================  ==========================  ======
+#:
+#: After the last stage, ER: close_drawer 3 (forgetting), push_pot_handle 6; PPL open mode:
+#: press_button 0, close_drawer 7 (scoped: as learned). PPL's new components alone learn no new
+#: skill at this scale (stage loss about 0.1 against 0.04 for LoRA; tried: 400 steps, m_new 4 or 8,
+#: lifelong lr 0.1 or 0.3): its FWT checkpoints stay 0, its pre-training skills succeed.
+#: Wall times above are with the machine's background jobs paused; under load they double.
+FAST = [
+    "profile=smoke",
+    "data.pretrain_skills=[press_button,close_drawer]",
+    "data.lifelong_skills=[push_pot_handle,open_drawer]",
+    "data.pretrain_episodes=8",
+    "data.lifelong_episodes=6",
+    "train.batch_size=16",
+    "train.pretrain_steps=600",
+    "train.lifelong_steps=200",
+    "train.lr_backbone=3e-3",
+    "train.warmup_steps=20",
+    "eval.episodes=8",
+    "eval.checkpoints_per_stage=2",
+    "text_encoder=tiny-clip",
+]
+#: Methods whose fast runs copy the pre-training of another's (same pre-training family): it
+#: is the same computation, run once.
+PRETRAIN_FROM = {"er": "lora"}
+
+
+def comparable(results: dict) -> dict:
+    """Results without what legitimately differs between two runs: wall times and the folder."""
+
+    def strip(obj):
+        if isinstance(obj, dict):
+            return {k: strip(v) for k, v in obj.items()
+                    if k not in ("wall_time_s", "train_s", "run_dir", "videos")}
+        if isinstance(obj, list):
+            return [strip(v) for v in obj]
+        return obj
+
+    return strip(json.loads(json.dumps(results)))
+
+
+def journal(run_dir: Path) -> dict:
+    """The ``done`` mapping of the run's ``state.json`` (``{}`` before it exists)."""
+    state = Path(run_dir) / "state.json"
+    for _ in range(20):
+        try:
+            return json.loads(state.read_text())["done"]
+        except FileNotFoundError:
+            return {}
+        except json.JSONDecodeError:  # never a torn file (atomic replace), but be safe
+            time.sleep(0.01)
+    raise RuntimeError(f"{state} does not parse")
+
+
+def recipe_env() -> dict:
+    """The subprocess environment: this checkout first, and this process's thread count (CPU
+    reductions, hence the bits, depend on it)."""
+    import torch
+
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+                OMP_NUM_THREADS=str(torch.get_num_threads()), MKL_NUM_THREADS=str(torch.get_num_threads()))
+
+
+def recipe(args: list[str]) -> list[str]:
+    return [sys.executable, str(ROOT / "recipes" / "ppl_continual.py"), *args, "quiet=true"]
+
+
+def run_until_killed(args: list[str], run_dir: Path, after: str, timeout: float = 600) -> dict:
+    """Runs the recipe with ``args`` as a subprocess and kills it (SIGKILL) as soon as the journal
+    step ``after`` is done; returns the journal as the kill left it.
+
+    The kill point is chosen by the journal, not by time: the step is done, and the phase it
+    belongs to is not (asserted), so the resumed run has to go on from that step's checkpoint.
+    """
+    log = open(run_dir.parent / f"{run_dir.name}.stderr", "ab")  # a file: a full pipe would block the run
+    proc = subprocess.Popen(recipe(args), env=recipe_env(), stdout=subprocess.DEVNULL, stderr=log,
+                            start_new_session=True)
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if after in journal(run_dir):
+                break
+            time.sleep(0.02)
+        if proc.poll() is not None:
+            log.flush()
+            err = (run_dir.parent / f"{run_dir.name}.stderr").read_text(errors="replace")[-3000:]
+            raise AssertionError(f"the run ended (rc {proc.returncode}) before {after} could be killed:\n{err}")
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=60)
+        log.close()
+    done = journal(run_dir)
+    assert after in done, f"killed before {after}"
+    phase = after.split("/")[0]
+    assert f"{phase}/train" not in done, f"the run finished {phase} before it could be killed"
+    assert not (run_dir / "results.json").exists()
+    return done
+
+
+class FastRuns:
+    """The session's fast runs and the helpers of the tests that use them (the ``fast`` fixture).
+
+    Attributes:
+        root: folder of the runs; their demonstrations are shared (``<root>/demos``).
+        overrides: :data:`FAST`.
+    """
+
+    overrides = FAST
+    comparable = staticmethod(comparable)
+    journal = staticmethod(journal)
+    run_until_killed = staticmethod(run_until_killed)
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self._made: dict[str, dict] = {}
+
+    def args(self, method: str, run_dir: Path | None = None) -> list[str]:
+        """The overrides of a fast run of ``method`` in ``run_dir`` (default ``<root>/<method>``)."""
+        args = [*FAST, f"method={method}", f"run_dir={run_dir or self.root / method}"]
+        if method in PRETRAIN_FROM:
+            args.append(f"pretrain_from={self.root / PRETRAIN_FROM[method]}")
+        return args
+
+    def config(self, method: str, run_dir: Path | None = None):
+        from ppl_rl.config import load_config
+
+        return load_config(self.args(method, run_dir))
+
+    def run(self, method: str) -> tuple[Path, dict]:
+        """``(run_dir, results)`` of the uninterrupted fast run of ``method``, made once per session
+        in this process (one thread, as the subprocesses: :func:`recipe_env`)."""
+        from ppl_rl.lifelong.loop import LifelongExperiment
+
+        run_dir = self.root / method
+        if method not in self._made:
+            if method in PRETRAIN_FROM:
+                self.run(PRETRAIN_FROM[method])
+            LifelongExperiment(self.config(method), progress=False).run_all()
+            self._made[method] = json.loads((run_dir / "results.json").read_text())
+        return run_dir, self._made[method]
+
+
+@pytest.fixture(scope="session")
+def fast(tmp_path_factory) -> FastRuns:
+    return FastRuns(tmp_path_factory.mktemp("fast"))
