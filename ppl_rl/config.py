@@ -184,6 +184,12 @@ class EvalConfig:
     #: Episodes run at once (simulators in one batched env, one policy call per chunk for all of
     #: them). Results do not depend on it (same seeds, same per-episode noise, bit for bit).
     n_envs: int = field(default=25, metadata=LIFELONG_ONLY)
+    #: FWT picks a stage's best checkpoint on the ``episodes`` above and scores it on the same
+    #: ones (the paper's definition), an upward bias that grows with the checkpoints; the kept
+    #: checkpoint is also scored on ``test_episodes`` other initial states (seeds from
+    #: ``test_seed``), reported as ``fwt_test``. 0: no test episodes.
+    test_episodes: int = field(default=50, metadata=LIFELONG_ONLY)
+    test_seed: int = field(default=200_000, metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -229,7 +235,7 @@ PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
         "prompt": {"m_pre": 4, "m_new": 2, "query_dim": 32},
         "baseline": {"er_episodes_per_skill": 2},
         "train": {"batch_size": 16, "pretrain_steps": 40, "lifelong_steps": 20, "warmup_steps": 5},
-        "eval": {"episodes": 2, "checkpoints_per_stage": 2},
+        "eval": {"episodes": 2, "checkpoints_per_stage": 2, "test_episodes": 2},
         "text_encoder": "tiny-clip",
     },
     "default": {},
@@ -382,9 +388,12 @@ def check_env_config(e: Any, prefix: str = "env.") -> None:
     Raises:
         ConfigError: the first invalid setting.
     """
-    from ppl_rl.envs import list_suites, valid_lighting
+    from ppl_rl.envs import list_suites, suite_unavailable, valid_lighting
 
     check_choice(f"{prefix}suite", e.suite, list_suites())
+    missing = suite_unavailable(e.suite)  # an optional install (metaworld) not in this environment
+    if missing:
+        raise config_error(f"{prefix}suite", e.suite, missing)
     # 8: the smallest image the tabletop renderer and the flow backends accept.
     check_int(f"{prefix}image_size", e.image_size, 8)
     check_choice(f"{prefix}lighting", e.lighting, valid_lighting())
@@ -525,6 +534,11 @@ def validate_config(cfg: Config) -> None:
     check_int("eval.checkpoints_per_stage", v.checkpoints_per_stage, 1)
     check_int("eval.videos", v.videos, 0, v.episodes, f"eval.episodes={v.episodes}")
     check_int("eval.n_envs", v.n_envs, 1)
+    check_int("eval.test_episodes", v.test_episodes, 0)
+    check_int("eval.test_seed", v.test_seed, 0)
+    if v.test_episodes and v.test_seed == v.seed:
+        raise config_error("eval.test_seed", v.test_seed, f"must differ from eval.seed={v.seed} "
+                           "(the test episodes are other initial states than the checkpoint-choosing ones)")
 
 
 def lifelong_only_keys(cls: type = Config, prefix: str = "") -> tuple[str, ...]:

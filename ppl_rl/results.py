@@ -366,6 +366,12 @@ def build_results(
                 raise ValueError(f"Lifelong stage {st.get('stage')} lacks 'checkpoints'/'best_segment'.")
             fwt[life[k]] = ck[st["best_segment"]]["success_rate"]
             curves[life[k]] = [c["success_rate"] for c in ck]
+        tests = [st.get("test") for st in out["stages"][1:][: len(stage_evals)]]
+        if tests and all(tests):
+            # The kept checkpoints scored on episodes that did not choose them (unbiased FWT).
+            per = {life[k]: t["success_rate"] for k, t in enumerate(tests)}
+            out["fwt_test"] = {"per_skill": per, "mean": sum(per.values()) / len(per),
+                               "episodes": tests[0]["n"], "seed": tests[0].get("eval_seed")}
         for mode in stage_evals[0]:
             if mode not in MODES:
                 raise ValueError(f"Unknown mode {mode!r}; valid: {MODES}.")
@@ -462,7 +468,8 @@ def result_rows(results: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]
 
 def results_to_markdown(results_list: Sequence[Mapping[str, Any]]) -> str:
     """A markdown table comparing runs, one row per (method, mode): pre-training mean, FWT per
-    lifelong skill and mean, BWT, NBT, AUC, and the change on pre-training skills. Cells a run
+    lifelong skill and mean, FWT of the kept checkpoints on separate test episodes (``fwt_test``),
+    BWT, NBT, AUC, and the change on pre-training skills. Cells a run
     does not define show ``–``.
 
     Args:
@@ -483,6 +490,7 @@ def results_to_markdown(results_list: Sequence[Mapping[str, Any]]) -> str:
         "pretrain avg",
         *[f"FWT {s}" for s in skills],
         "FWT avg",
+        "FWT test avg",
         "BWT",
         "NBT",
         "AUC",
@@ -498,6 +506,7 @@ def results_to_markdown(results_list: Sequence[Mapping[str, Any]]) -> str:
                 _fmt(_mean(r.get("pretrain"))),
                 *[_fmt(per.get(s)) for s in skills],
                 _fmt(_mean(lr.get("fwt"))),
+                _fmt(_mean(r.get("fwt_test")) if lr else None),
                 _fmt(_mean(lr.get("bwt"))),
                 _fmt(_mean(lr.get("nbt"))),
                 _fmt(_mean(lr.get("auc"))),

@@ -28,7 +28,7 @@ def er(rate: float, n: int = 10) -> EvalResult:
     return EvalResult(k / n, lo, hi, n, [True] * k + [False] * (n - k), [5] * n, list(range(n)), 0.5)
 
 
-def make(method="ppl", modes=("scoped", "open"), n_stages=3):
+def make(method="ppl", modes=("scoped", "open"), n_stages=3, test=None):
     # FWT (best checkpoint) a=0.8, b=0.9, c=0.7; off-diagonal evaluations in "open" reproduce the
     # hand-made matrix of tests/test_metrics.py:
     #   R = [[0.8, -, -], [0.6, 0.9, -], [0.4, 0.5, 0.7]]
@@ -48,6 +48,7 @@ def make(method="ppl", modes=("scoped", "open"), n_stages=3):
                 "train_s": 1.0,
                 "best_segment": best[sk],
                 "checkpoints": [er(v) for v in curves[sk]],
+                **({"test": {**er(test[sk]).to_dict(), "eval_seed": 7}} if test else {}),
             }
         )
     open_evals = [
@@ -107,6 +108,16 @@ def test_build_computes_matrix_and_metrics():
     assert r["stages"][1]["checkpoints"][1]["success_rate"] == 0.8
     validate_results(r)
     json.dumps(r, allow_nan=False)
+
+
+def test_fwt_on_test_episodes():
+    # The kept checkpoints scored on other episodes than those that chose them.
+    r = make(test={"a": 0.6, "b": 0.9, "c": 0.3})
+    assert r["fwt_test"]["per_skill"] == {"a": 0.6, "b": 0.9, "c": 0.3}
+    assert r["fwt_test"]["mean"] == pytest.approx(0.6) and r["fwt_test"]["seed"] == 7
+    assert r["lifelong"]["open"]["fwt"]["mean"] == pytest.approx(0.8)  # the paper's FWT, unchanged
+    assert "| 0.60 |" in results_to_markdown([r])
+    assert "fwt_test" not in make()
 
 
 def test_single_stage_and_no_stage():
@@ -204,10 +215,10 @@ def test_markdown_table():
     md = results_to_markdown([make(), make(method="multitask", modes=())])
     lines = md.strip().splitlines()
     assert lines[0] == (
-        "| method | pretrain avg | FWT a | FWT b | FWT c | FWT avg | BWT | NBT | AUC | BWT pretrain |"
+        "| method | pretrain avg | FWT a | FWT b | FWT c | FWT avg | FWT test avg | BWT | NBT | AUC | BWT pretrain |"
     )
-    assert lines[2] == "| ppl (scoped) | 0.75 | 0.80 | 0.90 | 0.70 | 0.80 | 0.00 | 0.00 | 0.80 | 0.00 |"
-    assert lines[3] == "| ppl (open) | 0.75 | 0.80 | 0.90 | 0.70 | 0.80 | -0.30 | 0.35 | 0.67 | -0.08 |"
-    assert lines[4] == "| multitask | 0.75 | – | – | – | – | – | – | – | – |"
+    assert lines[2] == "| ppl (scoped) | 0.75 | 0.80 | 0.90 | 0.70 | 0.80 | – | 0.00 | 0.00 | 0.80 | 0.00 |"
+    assert lines[3] == "| ppl (open) | 0.75 | 0.80 | 0.90 | 0.70 | 0.80 | – | -0.30 | 0.35 | 0.67 | -0.08 |"
+    assert lines[4] == "| multitask | 0.75 | – | – | – | – | – | – | – | – | – |"
     with pytest.raises(ValueError):
         results_to_markdown([])

@@ -49,8 +49,13 @@ class StageEvaluator:
         self.progress = progress
         self._cache: dict[tuple, dict] = {}
 
-    def _key(self, skill: str, fingerprint: str) -> tuple:
-        return (skill, fingerprint, self.cfg.eval.episodes, self.cfg.eval.seed)
+    def _key(self, skill: str, fingerprint: str, episodes: int | None = None, seed: int | None = None) -> tuple:
+        return (skill, fingerprint, episodes or self.cfg.eval.episodes,
+                self.cfg.eval.seed if seed is None else seed)
+
+    def _entry_key(self, entry: dict) -> tuple:
+        """The cache key of a results entry: its skill, fingerprint, episodes and seed."""
+        return self._key(entry["skill"], entry["fingerprint"], entry.get("n"), entry.get("eval_seed"))
 
     def _policy(self, skill: str, mode: str, seed: int | None):
         sid = self.data.skill_ids[skill]
@@ -58,8 +63,9 @@ class StageEvaluator:
 
     # ------------------------------------------------------------------ success rates
     def evaluate(self, skill: str, mode: str, episodes: int | None = None, lighting: str | None = None,
-                 tag: str = "eval"):
-        """Runs the seeded evaluation episodes of ``skill``; returns the ``EvalResult``."""
+                 tag: str = "eval", seed: int | None = None):
+        """Runs the seeded evaluation episodes of ``skill`` (``eval.episodes`` from ``eval.seed``,
+        unless given); returns the ``EvalResult``."""
         from ppl_rl.evaluation import evaluate_policy
 
         cfg = self.cfg
@@ -72,13 +78,14 @@ class StageEvaluator:
         env = make_policy_env(cfg, skill, lighting=lighting, with_flow=self.data.with_flow,
                               render=bool(videos), n_envs=min(cfg.eval.n_envs, n))
         try:
-            return evaluate_policy(policy, env, n, seed=cfg.eval.seed, skill=self.data.skill_ids[skill],
+            return evaluate_policy(policy, env, n, seed=cfg.eval.seed if seed is None else seed,
+                                   skill=self.data.skill_ids[skill],
                                    progress=self.progress, desc=f"eval {skill} ({mode})", n_video=videos,
                                    video_dir=self.video_root / tag / mode if videos else None)
         finally:
             env.close()
 
-    def entry(self, skill: str, mode: str, tag: str) -> dict:
+    def entry(self, skill: str, mode: str, tag: str, episodes: int | None = None, seed: int | None = None) -> dict:
         """Evaluation of ``skill`` as a results entry, with the policy's fingerprint and digest.
 
         When a policy with the same fingerprint (every tensor it computes with, bit for bit, and
@@ -86,12 +93,14 @@ class StageEvaluator:
         reused and the entry says so (``reused_from``): the evaluation would repeat it exactly.
         """
         fp = self.strategy.fingerprint(skill, self.data.skill_ids[skill], mode)
-        key = self._key(skill, fp)
+        key = self._key(skill, fp, episodes, seed)
         if key in self._cache:
             entry = dict(self._cache[key])
             entry["reused_from"] = entry.get("reused_from", entry["tag"])
         else:
-            entry = self.evaluate(skill, mode, tag=tag).to_dict()
+            entry = self.evaluate(skill, mode, episodes=episodes, tag=tag, seed=seed).to_dict()
+            if seed is not None:
+                entry["eval_seed"] = seed
         entry.update(skill=skill, mode=mode, tag=tag, fingerprint=fp,
                      action_digest=self.action_digest(skill, mode))
         self._cache.setdefault(key, entry)
@@ -104,7 +113,7 @@ class StageEvaluator:
         def walk(obj):
             if isinstance(obj, dict):
                 if "fingerprint" in obj and "skill" in obj:
-                    self._cache.setdefault(self._key(obj["skill"], obj["fingerprint"]), obj)
+                    self._cache.setdefault(self._entry_key(obj), obj)
                 else:
                     for v in obj.values():
                         walk(v)
@@ -122,7 +131,7 @@ class StageEvaluator:
         fingerprint: same method, same tensors); the reused entries then say where they come from.
         """
         for entry in entries:
-            self._cache.setdefault(self._key(entry["skill"], entry["fingerprint"]),
+            self._cache.setdefault(self._entry_key(entry),
                                    {**entry, "reused_from": f"{source}:{entry['tag']}"})
 
     # ------------------------------------------------------------------ how the policy acts

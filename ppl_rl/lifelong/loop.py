@@ -199,6 +199,9 @@ class LifelongExperiment:
         if best_eval["fingerprint"] != s.fingerprint(skill, self.skill_ids[skill], s.learn_mode):
             raise RuntimeError(f"{name}: the kept weights are not those of the best checkpoint "
                                f"(segment {phase['best_segment']})")
+        if self.cfg.eval.test_episodes:  # the kept checkpoint on initial states that did not choose it
+            phase["test"] = self.evaluator.entry(skill, s.learn_mode, tag=f"{name}_test",
+                                                 episodes=self.cfg.eval.test_episodes, seed=self.cfg.eval.test_seed)
         self.trainer.finish(name, s, phase)
         return phase
 

@@ -69,6 +69,8 @@ def stage_entry(stage: int, skills: Sequence[str], trainable_parameters: int, ph
     else:
         entry.update(best_segment=phase["best_segment"], action_digest=phase["action_digest"],
                      checkpoints=[h["eval"] for h in phase["history"]])
+        if "test" in phase:
+            entry["test"] = phase["test"]
     entry.update(facts or {})
     return entry
 
