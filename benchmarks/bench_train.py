@@ -11,7 +11,9 @@ of a training step of the stage loop (``ppl_rl.lifelong.loop``) at ``--batch``:
 
 and samples/s of the whole step. ``--flow always`` makes every method read the optical flow of
 its windows (what the dataset did before it skipped the flow for methods that do not read it), so
-the two settings side by side show what that costs.
+the two settings side by side show what that costs. ``--obs state,image`` also times each method
+with the paper's observation (``policy.use_image=true policy.state=proprio``: the agent-view
+image history through the conv encoder, proprioception only), the cost of image observations.
 
 Demonstrations: ``--demos <root>`` (a demo root with ``tabletop/<skill>`` folders), else a few are
 collected into a temporary folder first (about a minute).
@@ -19,7 +21,7 @@ collected into a temporary folder first (about a minute).
 Usage::
 
     python benchmarks/bench_train.py [--batch 64] [--repeats 30] [--methods multitask,ppl] [--flow both|auto|always]
-        [--optim for-loop,fused]
+        [--optim for-loop,fused] [--obs state,image]
         [--demos runs/demos/<tag> --skill grasp_cube]
 """
 
@@ -37,7 +39,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch
 
 from ppl_rl.builders import OPTIMIZER_IMPLS, make_optimizer, make_text_encoder
-from ppl_rl.config import load_config
+from ppl_rl.config import load_config, policy_state_dims
 from ppl_rl.data.dataset import DemoDataset, compute_stats
 from ppl_rl.lifelong.strategies import make_strategy
 from ppl_rl.modules.actor import EMA
@@ -52,14 +54,20 @@ def _demos(root: str | None, skill: str) -> Path:
     return out
 
 
-def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: str, impl: str) -> dict[str, float]:
-    cfg = load_config([f"method={method}", f"train.batch_size={batch}"])
+#: ``--obs`` choices: the policy's observation settings.
+OBSERVATIONS = {"state": [], "image": ["policy.use_image=true", "policy.state=proprio"]}
+
+
+def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: str, impl: str,
+           obs: str = "state") -> dict[str, float]:
+    cfg = load_config([f"method={method}", f"train.batch_size={batch}", *OBSERVATIONS[obs]])
     torch.manual_seed(0)
     text = make_text_encoder(cfg)
-    probe = DemoDataset(root, skill, text_encoder=text, seed=0)
+    view = {"with_image": cfg.policy.use_image, "state_dims": policy_state_dims(cfg)}
+    probe = DemoDataset(root, skill, text_encoder=text, seed=0, **view)
     strategy = make_strategy(cfg, probe.state_dim, probe.action_dim, text.embed_dim, compute_stats([probe]))
     with_flow = flow == "always" or bool(getattr(getattr(strategy, "query", None), "uses_flow", False))
-    ds = DemoDataset(root, skill, text_encoder=text, seed=0, with_flow=with_flow)
+    ds = DemoDataset(root, skill, text_encoder=text, seed=0, with_flow=with_flow, **view)
     groups = strategy.setup_pretrain()
     optimizer, scheduler = make_optimizer(groups, cfg, total_steps=10_000, impl=impl)
     ema = EMA(strategy.modules, decay=cfg.policy.ema_decay)
@@ -101,16 +109,20 @@ def main() -> None:
     parser.add_argument("--demos", default=None)
     parser.add_argument("--skill", default="grasp_cube")
     parser.add_argument("--optim", default="for-loop,fused", help=f"AdamW implementations: {list(OPTIMIZER_IMPLS)}")
+    parser.add_argument("--obs", default="state", help=f"policy observations: {list(OBSERVATIONS)}")
     args = parser.parse_args()
+    bad = [o for o in args.obs.split(",") if o not in OBSERVATIONS]
+    if bad:
+        parser.error(f"--obs {args.obs}: unknown {bad}; valid: {list(OBSERVATIONS)}")
     root = _demos(args.demos, args.skill)
     flows = ("always", "auto") if args.flow == "both" else (args.flow,)
     print(f"batch {args.batch}, {torch.get_num_threads()} threads, median over {args.repeats} steps (ms)")
-    print(f"{'method':>10} {'flow':>7} {'AdamW':>8} {'data':>7} {'forward':>8} {'backward':>9} {'optim':>7} {'ema':>6} "
+    print(f"{'method':>10} {'obs':>6} {'flow':>7} {'AdamW':>8} {'data':>7} {'forward':>8} {'backward':>9} {'optim':>7} {'ema':>6} "
           f"{'step':>7} {'samples/s':>10}")
     for method in args.methods.split(","):
-        for flow, impl in [(f, i) for f in flows for i in args.optim.split(",")]:
-            m = _bench(method, root, args.skill, args.batch, args.repeats, flow, impl)
-            print(f"{method:>10} {('read' if m['flow read'] else 'skipped'):>7} {impl:>8} {m['data']:7.2f} {m['forward']:8.2f} "
+        for obs, flow, impl in [(o, f, i) for o in args.obs.split(",") for f in flows for i in args.optim.split(",")]:
+            m = _bench(method, root, args.skill, args.batch, args.repeats, flow, impl, obs)
+            print(f"{method:>10} {obs:>6} {('read' if m['flow read'] else 'skipped'):>7} {impl:>8} {m['data']:7.2f} {m['forward']:8.2f} "
                   f"{m['backward']:9.2f} {m['optimizer']:7.2f} {m['ema']:6.2f} {m['step']:7.2f} "
                   f"{m['samples/s']:10.0f}")
 

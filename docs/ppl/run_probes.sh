@@ -9,8 +9,8 @@
 #
 # <source>: a finished default-profile PPL run (prompt.placement=pre_proj_raw) whose pre-training the
 # lifelong probes copy (pretrain_from); its demos must be under runs/ppl12/demos/. The placement
-# probes pre-train their own backbone (placement changes the architecture) at 3000 steps, all three
-# placements alike. Run one at a time on a quiet machine.
+# probes pre-train their own backbone (placement changes the architecture) for 2000 steps, all three
+# placements alike, and learn one lifelong skill. Run one at a time on a quiet machine.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 py=${PY:-.venv/bin/python}
@@ -18,18 +18,20 @@ source=$1; shift
 two=("data.lifelong_skills=[grasp_banana,place_cube_on_plate]" "prompt.modes=[scoped]" train.lifelong_steps=2000)
 # the source's pre-training settings (the default profile's when it ran)
 copy="prompt.placement=pre_proj_raw train.pretrain_steps=10000 pretrain_from=$source"
+# the placement probes: their own 2000-step pre-training, then grasp_banana only (the later override wins)
+short="train.pretrain_steps=2000 data.lifelong_skills=[grasp_banana]"
 declare -A probe=(
   # from the default run's pre-training (prompt.placement=pre_proj_raw)
-  [base]="method=ppl $copy"
+  [base]="method=ppl prompt.new_init=random $copy"
   [query_init]="method=ppl prompt.new_init=query $copy"
-  [alg1]="method=ppl_alg1 $copy"
+  [alg1]="method=ppl_alg1 prompt.new_init=random $copy"
   [alg1_query_init]="method=ppl_alg1 prompt.new_init=query $copy"
   [query_init_lr1e-2]="method=ppl prompt.new_init=query train.lr_lifelong=1e-2 $copy"
-  # placements, each with its own 3000-step pre-training
-  [place_pre_proj_raw]="method=ppl prompt.placement=pre_proj_raw train.pretrain_steps=3000"
-  [place_pre_proj]="method=ppl prompt.placement=pre_proj train.pretrain_steps=3000"
-  [place_post_proj]="method=ppl prompt.placement=post_proj train.pretrain_steps=3000"
-  [xattn]="method=ppl_xattn prompt.placement=pre_proj_raw train.pretrain_steps=3000"
+  # placements, each with its own short pre-training (2000 steps) and one lifelong skill
+  [place_pre_proj_raw]="method=ppl prompt.placement=pre_proj_raw prompt.new_init=random $short"
+  [place_pre_proj]="method=ppl prompt.placement=pre_proj prompt.new_init=random $short"
+  [place_post_proj]="method=ppl prompt.placement=post_proj prompt.new_init=random $short"
+  [xattn]="method=ppl_xattn prompt.placement=pre_proj_raw prompt.new_init=random $short"
 )
 order=(base query_init alg1 alg1_query_init query_init_lr1e-2 place_pre_proj_raw place_pre_proj place_post_proj xattn)
 names=("$@"); [ ${#names[@]} -eq 0 ] && names=("${order[@]}")
