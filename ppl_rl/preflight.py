@@ -69,7 +69,7 @@ def preflight(cfg: Config, text_encoder: bool = True) -> TextEmbedding | None:
         'tiny-clip'
     """
     from ppl_rl.builders import make_text_encoder
-    from ppl_rl.lifelong.loop import default_run_dir
+    from ppl_rl.rundir import default_run_dir
 
     if cfg.run_dir:
         check_folder("run_dir", cfg.run_dir, Path(cfg.run_dir))

@@ -305,3 +305,8 @@ class RunDir:
 
     def __repr__(self) -> str:
         return f"RunDir({str(self.path)!r}, done={self.done_steps()})"
+
+
+def default_run_dir(cfg: Any) -> Path:
+    """``runs/<method>_<profile>_seed<seed>``: the run folder when ``run_dir`` is not set."""
+    return Path("runs") / f"{cfg.method}_{cfg.profile}_seed{cfg.seed}"

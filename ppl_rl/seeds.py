@@ -31,7 +31,7 @@ EVAL_STREAM = 0x4556414C
 #: The global RNG at the start of phase ``p`` (0: pre-training, ``k``: lifelong stage ``k``) is
 #: seeded ``seed * PHASE_SEED_FACTOR + p * PHASE_SEED_STEP + salt`` (both primes), so that each
 #: phase is independent of how the ones before it were computed
-#: (:func:`ppl_rl.lifelong.loop.phase_seed`).
+#: (:func:`phase_seed`).
 PHASE_SEED_FACTOR = 1_000_003
 PHASE_SEED_STEP = 7_919
 
@@ -51,3 +51,12 @@ POOL_SEED_FACTOR = 1_000_003
 #: The fixed demonstration windows the action digests are computed on: one seed whatever the
 #: run's, so that the digests of runs with different seeds are computed on the same windows.
 PROBE_SEED = 12345
+
+
+def phase_seed(seed: int, phase: int, salt: int = 0) -> int:
+    """Seed of the global RNG at the start of a phase (0: pre-training, k: lifelong stage k).
+
+    Reseeding at every phase boundary makes each phase independent of how the previous ones were
+    computed (in this process, or loaded from a checkpoint by a resumed run).
+    """
+    return (seed * PHASE_SEED_FACTOR + phase * PHASE_SEED_STEP + salt) % (2**63)

@@ -30,7 +30,8 @@ def main(argv: list[str] | None = None) -> dict:
     from ppl_rl.cli import user_errors
     from ppl_rl.config import check_int, config_error
     from ppl_rl.envs import valid_lighting
-    from ppl_rl.lifelong.loop import LifelongExperiment, default_run_dir
+    from ppl_rl.lifelong.loop import LifelongExperiment
+    from ppl_rl.rundir import default_run_dir
     from ppl_rl.fileio import atomic_write_json
     from ppl_rl.rundir import CONFIG_FILE
 

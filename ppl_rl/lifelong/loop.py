@@ -31,23 +31,10 @@ from ppl_rl.lifelong.evaluator import StageEvaluator
 from ppl_rl.lifelong.pretraining import copy_pretraining
 from ppl_rl.lifelong.strategies import Strategy, make_strategy, strategy_class
 from ppl_rl.lifelong.trainer import PhaseTrainer
-from ppl_rl.seeds import PHASE_SEED_FACTOR, PHASE_SEED_STEP
+from ppl_rl.rundir import default_run_dir
+from ppl_rl.seeds import phase_seed
 
 log = logging.getLogger(__name__)
-
-
-def phase_seed(seed: int, phase: int, salt: int = 0) -> int:
-    """Seed of the global RNG at the start of a phase (0: pre-training, k: lifelong stage k).
-
-    Reseeding at every phase boundary makes each phase independent of how the previous ones were
-    computed (in this process, or loaded from a checkpoint by a resumed run).
-    """
-    return (seed * PHASE_SEED_FACTOR + phase * PHASE_SEED_STEP + salt) % (2**63)
-
-
-def default_run_dir(cfg: Config) -> Path:
-    """``runs/<method>_<profile>_seed<seed>``: the run folder when ``run_dir`` is not set."""
-    return Path("runs") / f"{cfg.method}_{cfg.profile}_seed{cfg.seed}"
 
 
 class LifelongExperiment:
