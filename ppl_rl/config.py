@@ -388,9 +388,12 @@ def check_env_config(e: Any, prefix: str = "env.") -> None:
     Raises:
         ConfigError: the first invalid setting.
     """
-    from ppl_rl.envs import list_suites, valid_lighting
+    from ppl_rl.envs import list_suites, suite_unavailable, valid_lighting
 
     check_choice(f"{prefix}suite", e.suite, list_suites())
+    missing = suite_unavailable(e.suite)  # an optional install (metaworld) not in this environment
+    if missing:
+        raise config_error(f"{prefix}suite", e.suite, missing)
     # 8: the smallest image the tabletop renderer and the flow backends accept.
     check_int(f"{prefix}image_size", e.image_size, 8)
     check_choice(f"{prefix}lighting", e.lighting, valid_lighting())

@@ -1,4 +1,5 @@
-"""The embedded MuJoCo skill suite: scene, skills, scripted experts and the TorchRL env.
+"""The embedded MuJoCo skill suite: scene, skills, scripted experts and the TorchRL env; the
+Meta-World suite (``ppl_rl.envs.metaworld``, an optional install).
 
 Example:
     >>> from ppl_rl.envs import get_suite, make_env, make_expert
@@ -16,12 +17,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 
-from ppl_rl.envs.expert import ScriptedExpert, make_expert
+from ppl_rl.envs.expert import ScriptedExpert
 from ppl_rl.envs.lighting import LIGHT_PRESETS, LIGHT_SCHEDULES, LightingSchedule, valid_lighting
 from ppl_rl.envs.skills import Phase, SkillSpec
-from ppl_rl.envs.suites import Suite, get_suite, list_suites
+from ppl_rl.envs.suites import Suite, get_suite, list_suites, suite_unavailable
 from ppl_rl.envs.tabletop import ACTION_DIM, TabletopEnv
 from ppl_rl.envs.batched import TabletopBatchEnv  # noqa: E402  (needs TabletopEnv)
+# Imports Meta-World itself only when one of its envs is built.
+from ppl_rl.envs.metaworld import MetaWorldBatchEnv, MetaWorldEnv, MetaWorldExpert, is_metaworld_env
 
 
 def make_env(
@@ -33,7 +36,7 @@ def make_env(
     seed: int | None = None,
     device: str | torch.device = "cpu",
     n_envs: int | None = None,
-) -> TabletopEnv | TabletopBatchEnv:
+) -> TabletopEnv | TabletopBatchEnv | MetaWorldEnv | MetaWorldBatchEnv:
     """Builds the TorchRL env of one skill of a suite.
 
     Args:
@@ -46,19 +49,27 @@ def make_env(
         seed: seed of the initial-state generator. Defaults to ``None`` (seed 0).
         device: device of the output tensors. Defaults to ``"cpu"``.
         n_envs: ``None`` (default) for one episode at a time; an int for a
-            :class:`TabletopBatchEnv` of that many simulators (batch size ``[n_envs]``; element
-            ``i`` seeded with ``seed + i``).
+            :class:`TabletopBatchEnv` (:class:`MetaWorldBatchEnv` for ``metaworld``) of that many
+            simulators (batch size ``[n_envs]``; element ``i`` seeded with ``seed + i``).
 
     Returns:
-        A :class:`TabletopEnv` with batch size ``[]``, or a :class:`TabletopBatchEnv`.
+        A :class:`TabletopEnv` with batch size ``[]``, or a :class:`TabletopBatchEnv`; for the
+        ``metaworld`` suite a :class:`MetaWorldEnv` or a :class:`MetaWorldBatchEnv`.
 
     Raises:
         KeyError: unknown suite or skill (the message lists the valid names).
         ValueError: unknown lighting (the message lists the valid values).
+        ModuleNotFoundError: the suite needs an optional install that is missing (the message
+            names the install command).
     """
     if lighting not in LIGHT_SCHEDULES:
         raise ValueError(f"Unknown lighting {lighting!r}; valid values are {valid_lighting()}.")
     spec = get_suite(suite).skill(skill)
+    if suite == "metaworld":
+        from ppl_rl.envs.metaworld import make_metaworld_env
+
+        return make_metaworld_env(spec, image_size=image_size, lighting=lighting, render=render, seed=seed,
+                                  device=device, n_envs=n_envs, suite_name=suite)
     if n_envs is not None:
         return TabletopBatchEnv(spec, n_envs, image_size=image_size, lighting=lighting, render=render,
                                 seed=seed, device=device, suite_name=suite)
@@ -66,11 +77,28 @@ def make_env(
                        device=device, suite_name=suite)
 
 
+def make_expert(env, seed: int = 0, noise: float = 0.1) -> ScriptedExpert | MetaWorldExpert:
+    """Returns the expert of ``env``'s skill: Meta-World's scripted policy for a
+    :class:`MetaWorldEnv`, else the tabletop's :class:`ScriptedExpert`.
+
+    Args:
+        env: the env (or a ``TransformedEnv`` around it) whose simulator the expert reads.
+        seed: seed of the expert's own randomness. Defaults to 0.
+        noise: standard deviation of the action noise, in action units. Defaults to 0.1.
+    """
+    if is_metaworld_env(env):
+        return MetaWorldExpert(env, seed=seed, noise=noise)
+    return ScriptedExpert(env, seed=seed, noise=noise)
+
+
 __all__ = [
     "ACTION_DIM",
     "LIGHT_PRESETS",
     "LIGHT_SCHEDULES",
     "LightingSchedule",
+    "MetaWorldBatchEnv",
+    "MetaWorldEnv",
+    "MetaWorldExpert",
     "Phase",
     "ScriptedExpert",
     "SkillSpec",
@@ -81,5 +109,6 @@ __all__ = [
     "list_suites",
     "make_env",
     "make_expert",
+    "suite_unavailable",
     "valid_lighting",
 ]

@@ -2,11 +2,13 @@
 
 Usage::
 
-    python -m ppl_rl.envs.check_experts --episodes 100 [--suite tabletop] [--skills a b]
+    python -m ppl_rl.envs.check_experts --episodes 100 [--suite tabletop|metaworld] [--skills a b]
         [--noise 0.1] [--render]
 
-Prints one line per skill: success rate, mean/max episode length, horizon. Exits with status 1
-when a skill's rate is below ``--min-success`` (default 0.95).
+Checks the skills of the suite's split (pre-training and lifelong skills) unless ``--skills``
+names others. Prints one line per skill: success rate, mean/max episode length, horizon. Exits
+with status 1 when a skill's rate is below ``--min-success`` (default 0.95), with status 2 when
+the suite cannot run here (``--suite metaworld`` without Meta-World installed).
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def check_skill(suite: str, skill: str, episodes: int, noise: float, render: boo
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", default="tabletop")
-    parser.add_argument("--skills", nargs="*", default=None, help="default: every skill")
+    parser.add_argument("--skills", nargs="*", default=None, help="default: the suite's split")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--noise", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=0)
@@ -77,14 +79,21 @@ def main(argv: list[str] | None = None) -> int:
     from ppl_rl.envs import get_suite
 
     torch.set_num_threads(1)
-    suite = get_suite(args.suite)
-    names = args.skills or suite.skill_names
+    try:
+        suite = get_suite(args.suite)
+        names = args.skills or [*suite.pretrain_skills, *suite.lifelong_skills]
+        for name in names:
+            suite.skill(name)
+    except (KeyError, ModuleNotFoundError) as err:  # their messages say what is valid / what to install
+        print(f"error: {err.args[0]}", file=sys.stderr)
+        return 2
     ok = True
-    print(f"{'skill':<22} {'stage':<9} {'success':>8} {'mean_len':>9} {'max_len':>8} {'horizon':>8}")
+    width = max(22, *(len(n) for n in names))
+    print(f"{'skill':<{width}} {'stage':<9} {'success':>8} {'mean_len':>9} {'max_len':>8} {'horizon':>8}")
     for name in names:
         r = check_skill(args.suite, name, args.episodes, args.noise, args.render, args.seed)
         ok &= r["success_rate"] >= args.min_success
-        print(f"{name:<22} {suite.skill(name).stage:<9} {r['success_rate']:>8.2f} {r['mean_len']:>9.1f} "
+        print(f"{name:<{width}} {suite.skill(name).stage:<9} {r['success_rate']:>8.2f} {r['mean_len']:>9.1f} "
               f"{r['max_len']:>8d} {r['horizon']:>8d}   ({r['seconds']:.0f} s)"
               + (f"  failed episodes: {r['failed_episodes']}" if r["failed_episodes"] else ""), flush=True)
     return 0 if ok else 1

@@ -59,8 +59,7 @@ _SCENE_XML = """
 <mujoco model="ppl_tabletop">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{timestep}" cone="elliptic" impratio="5" integrator="implicitfast">
-    <!-- Resting objects sleep (their islands are skipped) until a contact wakes them. -->
-    <flag sleep="enable"/>
+    {sleep_flag}
   </option>
   <visual>
     <!-- No shadow map and no multisampling: software rendering is about 100x faster. -->
@@ -209,6 +208,14 @@ _SCENE_XML = """
 """
 
 
+def _has_sleep() -> bool:
+    """Whether this MuJoCo knows the ``sleep`` option flag (island sleeping, MuJoCo 3.4 on)."""
+    import mujoco
+
+    major, minor = (int(x) for x in mujoco.__version__.split(".")[:2])
+    return (major, minor) >= (3, 4)
+
+
 def scene_xml(timestep: float = 0.005, offscreen_size: int = 128) -> str:
     """Returns the MJCF text of the tabletop scene.
 
@@ -225,9 +232,13 @@ def scene_xml(timestep: float = 0.005, offscreen_size: int = 128) -> str:
         >>> model = mujoco.MjModel.from_xml_string(scene_xml())
     """
     home = GRIPPER_HOME
-    # The gripper joints are offsets from the home pose, so ranges are shifted by it.
+    # Resting objects sleep (their islands are skipped) until a contact wakes them: a speed-up of
+    # the MuJoCo versions that have island sleeping (3.4 on); older ones (the Meta-World install's
+    # 3.3.0) do not know the flag, and simulate every body at every step.
+    sleep_flag = '<flag sleep="enable"/>' if _has_sleep() else ""
     rng = [f"{lo - h:.4f} {hi - h:.4f}" for lo, hi, h in zip(WORKSPACE_LOW, WORKSPACE_HIGH, home)]
     return _SCENE_XML.format(
+        sleep_flag=sleep_flag,
         timestep=timestep,
         offwidth=offscreen_size,
         offheight=offscreen_size,

@@ -65,14 +65,47 @@ class Suite:
             ) from None
 
 
-_SUITES = {"tabletop": (tabletop_skills, tabletop_state_bounds)}
-#: Proprioceptive state dimensions per suite (tabletop: gripper position and width).
-_PROPRIO_DIMS = {"tabletop": TABLETOP_PROPRIO_DIMS}
+def _metaworld_skills() -> list[SkillSpec]:
+    from ppl_rl.envs.metaworld import metaworld_skills  # imports Meta-World: only when asked for
+
+    return metaworld_skills()
+
+
+def _metaworld_state_bounds() -> tuple[np.ndarray, np.ndarray]:
+    from ppl_rl.envs.metaworld import state_bounds
+
+    return state_bounds()
+
+
+def _metaworld_missing() -> str | None:
+    from ppl_rl.envs.metaworld import metaworld_missing
+
+    return metaworld_missing()
+
+
+_SUITES = {"tabletop": (tabletop_skills, tabletop_state_bounds),
+           "metaworld": (_metaworld_skills, _metaworld_state_bounds)}
+#: Proprioceptive state dimensions per suite (tabletop: gripper position and width; metaworld:
+#: hand position and gripper opening).
+_PROPRIO_DIMS = {"tabletop": TABLETOP_PROPRIO_DIMS, "metaworld": (0, 1, 2, 3)}
+#: Suites that need an optional install: ``() -> why the suite cannot run here (one line) or None``.
+_REQUIREMENTS = {"metaworld": _metaworld_missing}
 
 
 def list_suites() -> list[str]:
-    """Returns the names of the registered suites."""
+    """Returns the names of the registered suites (installed or not, see :func:`suite_unavailable`)."""
     return list(_SUITES)
+
+
+def suite_unavailable(name: str) -> str | None:
+    """Why suite ``name`` cannot run in this environment (a missing optional install), or ``None``.
+
+    Example:
+        >>> suite_unavailable("tabletop") is None
+        True
+    """
+    check = _REQUIREMENTS.get(name)
+    return check() if check is not None else None
 
 
 def get_suite(name: str) -> Suite:
@@ -80,8 +113,13 @@ def get_suite(name: str) -> Suite:
 
     Raises:
         KeyError: for an unknown suite; the message lists the valid ones.
+        ModuleNotFoundError: the suite needs an optional install that is missing here (the
+            message names the install command).
     """
     if name not in _SUITES:
         raise KeyError(f"Unknown suite {name!r}; valid suites are {list_suites()}.")
+    missing = suite_unavailable(name)
+    if missing:
+        raise ModuleNotFoundError(missing)
     skills, bounds = _SUITES[name]
     return Suite(name, skills(), state_bounds=bounds, proprio_dims=_PROPRIO_DIMS.get(name))

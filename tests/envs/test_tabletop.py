@@ -228,4 +228,9 @@ def test_expert_states_lie_within_the_state_bounds(skill):
     env = make_env(skill=skill, render=False, seed=3)
     td = env.rollout(env.skill.horizon, policy=make_expert(env, seed=3))
     states = td["next", "observation", "state"].numpy()
-    assert (states >= lo - 1e-6).all() and (states <= hi + 1e-6).all()
+    from ppl_rl.envs.scene import _has_sleep
+
+    # Without island sleeping (MuJoCo < 3.4: the Meta-World install) a resting object is simulated
+    # at every step and sinks up to 8 mm into the table (measured: the plate, under 3.3.0).
+    below = 1e-6 if _has_sleep() else 0.01
+    assert (states >= lo - below).all() and (states <= hi + 1e-6).all()
