@@ -136,9 +136,10 @@ class PromptConfig:
     #: Initialisation of a lifelong stage's new components: ``random`` (orthogonal P, K, A, as
     #: CODA-Prompt), or ``query`` (K from the new skill's mean query times A, so that its
     #: weights start at 1; P at zero, so that the stage starts from the pre-trained policy).
-    #: ``query`` by measurement (docs/PPL.md): FWT 0.60 / 0.56 against 0.50 / 0.36 on grasp_banana
-    #: and place_cube_on_plate from the same pre-training (default profile, seed 0, 50 episodes).
-    new_init: str = field(default="query", metadata=LIFELONG_ONLY)
+    #: ``random`` by measurement (docs/PPL.md; default profile, seed 0, the same pre-training):
+    #: ``query`` raised grasp_banana and place_cube_on_plate (0.60 / 0.56 against 0.50 / 0.36) but
+    #: not the five lifelong skills together (mean FWT 0.60 against 0.62).
+    new_init: str = field(default="random", metadata=LIFELONG_ONLY)
 
 
 @dataclass
