@@ -3,7 +3,8 @@
     python docs/ppl/table.py runs/ppl12 [--out docs/ppl/probes.md]
 
 One row per finished probe: its method and settings, pre-training mean success, FWT of each
-lifelong skill (best of the stage's checkpoints, 50 episodes each) with its mean, scoped BWT, the
+lifelong skill (best of the stage's checkpoints, 50 episodes each) with its mean, the mean of the
+kept checkpoints on the test episodes (``fwt_test``), scoped BWT, the
 last-batch training loss of each stage, and the training seconds of the lifelong stages. A probe
 still running is listed as such. The journal (``state.json``) carries the per-segment losses.
 """
@@ -42,6 +43,7 @@ def _row(run: Path) -> str | None:
         train_s += sum(h["train_s"] for h in history)
     cells = [run.name, settings, f"{r['pretrain']['mean']:.2f}",
              *(f"{fwt[s]:.2f}" if s in fwt else "" for s in SKILLS), f"**{scoped['fwt']['mean']:.2f}**",
+             f"{r['fwt_test']['mean']:.2f}" if r.get("fwt_test") else "–",
              f"{scoped['bwt']['mean']:.2f}", " / ".join(losses), f"{train_s:.0f}"]
     return "| " + " | ".join(cells) + " |"
 
@@ -56,8 +58,8 @@ def main() -> None:
     if not rows:
         raise SystemExit(f"error: no probe run under {args.root} (expected folders named {ORDER})")
     header = ("| probe | settings | pre-training mean | FWT grasp_banana | FWT place_cube_on_plate | FWT mean "
-              "| BWT (scoped) | last-batch loss per stage | lifelong train s |\n"
-              "|---|---|---:|---:|---:|---:|---:|---|---:|")
+              "| FWT test mean | BWT (scoped) | last-batch loss per stage | lifelong train s |\n"
+              "|---|---|---:|---:|---:|---:|---:|---:|---|---:|")
     table = "\n".join([header, *rows])
     print(table)
     if args.out:
