@@ -21,6 +21,10 @@ ORDER = ["base", "query_init", "alg1", "alg1_query_init", "query_init_lr1e-2",
          "place_pre_proj_raw", "place_pre_proj", "place_post_proj", "xattn"]
 
 
+def _fmt(x: float | None) -> str:
+    return "–" if x is None else f"{x:.2f}"
+
+
 def _row(run: Path) -> str | None:
     results = run / "results.json"
     if not results.exists():
@@ -44,7 +48,7 @@ def _row(run: Path) -> str | None:
     cells = [run.name, settings, f"{r['pretrain']['mean']:.2f}",
              *(f"{fwt[s]:.2f}" if s in fwt else "" for s in SKILLS), f"**{scoped['fwt']['mean']:.2f}**",
              f"{r['fwt_test']['mean']:.2f}" if r.get("fwt_test") else "–",
-             f"{scoped['bwt']['mean']:.2f}", " / ".join(losses), f"{train_s:.0f}"]
+             _fmt(scoped["bwt"]["mean"]), " / ".join(losses), f"{train_s:.0f}"]
     return "| " + " | ".join(cells) + " |"
 
 
