@@ -132,6 +132,8 @@ class PromptConfig:
     #: ``pre_proj`` (before the key/value projections, layer-normed as the tokens are: the paper's
     #: equation), ``post_proj`` (beside the projected keys/values, at their RMS: prefix tuning and
     #: the prompt-pool reference code), ``pre_proj_raw`` (before the projections, unnormalised).
+    #: ``pre_proj_raw``, the earlier behaviour, by measurement: none of the three is measurably
+    #: better (docs/PPL.md: pre-training 0.64 / 0.66 / 0.59 after 2000 steps, FWT within noise).
     placement: str = "pre_proj_raw"
     #: Initialisation of a lifelong stage's new components: ``random`` (orthogonal P, K, A, as
     #: CODA-Prompt), or ``query`` (K from the new skill's mean query times A, so that its
