@@ -31,14 +31,13 @@ import mujoco
 import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from ppl_rl import keys
 from ppl_rl.envs.batched import TabletopBatchEnv
 from ppl_rl.envs.lighting import LightingSchedule
 from ppl_rl.envs.skills import SkillSpec
-from ppl_rl.envs.tabletop import ACTION_DIM
+from ppl_rl.envs.tabletop import ACTION_DIM, TabletopEnv
 
 __all__ = [
     "DEFAULT_CAMERA",
@@ -325,30 +324,8 @@ class MetaWorldEnv(EnvBase):
         self._set_seed(seed if seed is not None else 0)
 
     # --- specs --------------------------------------------------------------------------
-    def _make_specs(self) -> None:
-        obs = {"state": Unbounded(shape=(STATE_DIM,), dtype=torch.float32, device=self.device)}
-        if self.render_images:
-            s = self.image_size
-            obs["image"] = Composite(
-                agentview=Bounded(0, 255, shape=(3, s, s), dtype=torch.uint8, device=self.device),
-                device=self.device,
-            )
-        self.observation_spec = Composite(
-            {
-                keys.OBSERVATION: Composite(obs, device=self.device),
-                keys.INSTRUCTION: NonTensor(shape=(), example_data=self.skill.instruction, device=self.device),
-                keys.SKILL_ID: Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
-                keys.SUCCESS: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            },
-            device=self.device,
-        )
-        self.action_spec = Bounded(-1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32, device=self.device)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            {k: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
-             for k in (keys.DONE, keys.TERMINATED, keys.TRUNCATED)},
-            device=self.device,
-        )
+    # The tabletop env's keys and specs contract, with this env's state width.
+    _make_specs = TabletopEnv._make_specs
 
     # --- simulator-level API (shared with MetaWorldBatchEnv) -------------------------------
     def _set_seed(self, seed: int | None) -> None:

@@ -112,7 +112,9 @@ class TabletopEnv(EnvBase):
 
     # --- specs --------------------------------------------------------------------------
     def _make_specs(self) -> None:
-        obs = {"state": Unbounded(shape=(STATE_DIM,), dtype=torch.float32, device=self.device)}
+        # Reads only what every skill env of the package sets (state_dim, render_images,
+        # image_size, skill, device): MetaWorldEnv uses it as is.
+        obs = {"state": Unbounded(shape=(self.state_dim,), dtype=torch.float32, device=self.device)}
         if self.render_images:
             s = self.image_size
             obs["image"] = Composite(
