@@ -69,6 +69,11 @@ EXPERT_ACTION = "expert_action"
 STATE_HISTORY = (OBSERVATION, "state_history")
 #: Image history for a diffusion actor that reads images, uint8 ``[n_obs_steps, 3, H, W]``.
 IMAGE_HISTORY = (OBSERVATION, "image_history")
+#: Diffusion noise ``[B, horizon, A]`` and timesteps int64 ``[B]`` of a training batch, when the
+#: caller draws them (data-parallel training draws them for the global batch and gives each
+#: process its rows); absent, the loss draws them itself.
+DIFFUSION_NOISE = ("diffusion", "noise")
+DIFFUSION_TIMESTEP = ("diffusion", "timestep")
 
 # --- evaluation -----------------------------------------------------------
 #: Seed of the initial state of the running evaluation episode, int64 ``[1]``; written by

@@ -30,6 +30,7 @@ def parse_args(argv: list[str] | None = None, text_encoder: bool = True):
     Raises:
         ConfigError: a bad override, run flag or path, or an encoder that cannot be loaded.
     """
+    from ppl_rl import distributed
     from ppl_rl.cli import user_errors
     from ppl_rl.config import config_error, load_config
     from ppl_rl.preflight import preflight
@@ -49,6 +50,9 @@ def parse_args(argv: list[str] | None = None, text_encoder: bool = True):
         cfg = load_config(rest)
         # Before logging is configured, so that the encoder's load is logged once: by the run.
         preflight(cfg, text_encoder=text_encoder)
-    logging.basicConfig(level=logging.WARNING if flags["quiet"] else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s")
+    # Under torchrun: join the process group (gloo on the CPU, nccl with device=cuda). A plain
+    # run initialises nothing.
+    ctx = distributed.init_from_env(cfg.device)
+    logging.basicConfig(level=logging.WARNING if flags["quiet"] or not ctx.is_main else logging.INFO,
+                        format=f"%(levelname)s {f'rank {ctx.rank} ' if ctx.enabled else ''}%(name)s: %(message)s")
     return cfg, flags

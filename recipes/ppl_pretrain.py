@@ -19,6 +19,8 @@ def main(argv: list[str] | None = None) -> dict:
     exp = LifelongExperiment(cfg, resume=flags["resume"], overwrite=flags["overwrite"],
                              progress=not flags["quiet"])
     results = exp.run_all(stop_after="pretrain")
+    if results is None:  # a rank other than 0 of a torchrun launch
+        return None
     print("pre-training success:")
     for skill, rate in results["pretrain"]["success"].items():
         print(f"  {skill:28s} {rate:.2f}")

@@ -13,6 +13,10 @@ earlier skill with the kept weights, in each prompt mode); ``prompt_weights`` (p
 
 A run stopped anywhere (``kill -9`` included) resumes from the last finished segment and computes
 the same numbers as an uninterrupted one on the same machine.
+
+Started by ``torchrun`` (:mod:`ppl_rl.distributed`), every process trains its shard of each batch
+and rank 0 alone collects demonstrations, evaluates and writes the run folder; :meth:`run_all`
+returns the results on rank 0 and ``None`` on the others.
 """
 
 from __future__ import annotations
@@ -23,8 +27,9 @@ from pathlib import Path
 
 import torch
 
+from ppl_rl import distributed
 from ppl_rl.builders import demo_root, make_text_encoder
-from ppl_rl.config import Config, to_dict
+from ppl_rl.config import Config, config_error, to_dict
 from ppl_rl.lifelong import report
 from ppl_rl.lifelong.data import SkillData, run_skills
 from ppl_rl.lifelong.evaluator import StageEvaluator
@@ -57,17 +62,26 @@ class LifelongExperiment:
         from ppl_rl.loggers import make_logger
         from ppl_rl.rundir import RunDir
 
+        ctx = self.ctx = distributed.context()
+        if cfg.train.batch_size % ctx.world_size:
+            raise config_error("train.batch_size", cfg.train.batch_size,
+                               f"must be a multiple of the number of processes ({ctx.world_size})")
         self.cfg = cfg
-        self.progress = progress
+        self.progress = progress = progress and ctx.is_main
         self.path = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
         self.suite = get_suite(cfg.env.suite)
         self.pretrain_skills, self.lifelong_skills = run_skills(cfg, self.suite)
         self.skill_ids = {s: self.suite.skill(s).index for s in self.pretrain_skills + self.lifelong_skills}
-        self.run = RunDir(self.path, to_dict(cfg), resume=resume, overwrite=overwrite)
-        self.logger = make_logger(cfg.logger, self.path, self.path.name, to_dict(cfg), wandb_mode=cfg.wandb_mode)
+        config = to_dict(cfg)
+        # Rank 0 creates (or checks) the folder; the other ranks then open it to read checkpoints.
+        self.run = ctx.on_main(lambda: RunDir(self.path, config, resume=resume, overwrite=overwrite))
+        if not ctx.is_main:
+            self.run = RunDir(self.path, config, resume=True)
+        self.logger = make_logger(cfg.logger if ctx.is_main else "none", self.path, self.path.name, config,
+                                  wandb_mode=cfg.wandb_mode)
         self.data = SkillData(cfg, demo_root(cfg, self.path), self.skill_ids,
                               with_flow=strategy_class(cfg.method).reads_flow(cfg), progress=progress)
-        self.trainer = PhaseTrainer(cfg, self.run, self.logger, progress=progress)
+        self.trainer = PhaseTrainer(cfg, self.run, self.logger, progress=progress, ctx=ctx)
         self.text = None
         self.strategy: Strategy | None = None
         self.evaluator: StageEvaluator | None = None
@@ -80,11 +94,7 @@ class LifelongExperiment:
         """Builds the run's text encoder, strategy (initial weights) and evaluator, seeded."""
         torch.manual_seed(self.cfg.seed)
         self.text = self.data.text = make_text_encoder(self.cfg)
-        if not self.run.is_done("demos"):
-            episodes = {s: self.cfg.data.pretrain_episodes for s in self.pretrain_skills}
-            episodes.update({s: self.cfg.data.lifelong_episodes for s in self.lifelong_skills})
-            self.data.ensure_demos(episodes)
-            self.run.mark_done("demos", {"root": str(self.data.root)})
+        self.ctx.on_main(self._demos)
         pre_ds = [self.data.dataset(sk) for sk in self.pretrain_skills]
         stats = self.data.normalization_stats(pre_ds, self.suite)
         dims = (pre_ds[0].state_dim, pre_ds[0].action_dim, self.text.embed_dim)
@@ -92,6 +102,13 @@ class LifelongExperiment:
         self.evaluator = StageEvaluator(self.cfg, self.strategy, self.data, self.suite, self.path / "videos",
                                         progress=self.progress)
         return self.strategy
+
+    def _demos(self) -> None:
+        if not self.run.is_done("demos"):
+            episodes = {s: self.cfg.data.pretrain_episodes for s in self.pretrain_skills}
+            episodes.update({s: self.cfg.data.lifelong_episodes for s in self.lifelong_skills})
+            self.data.ensure_demos(episodes)
+            self.run.mark_done("demos", {"root": str(self.data.root)})
 
     # ------------------------------------------------------------------ the run
     def run_all(self, stop_after: str | None = None) -> dict:
@@ -108,14 +125,15 @@ class LifelongExperiment:
 
         if stop_after not in (None, "pretrain"):
             raise ValueError(f"stop_after must be None or 'pretrain', got {stop_after!r}")
-        if (self.path / "results.json").exists():
+        cfg, run, trainer, ctx = self.cfg, self.run, self.trainer, self.ctx
+        if ctx.broadcast((self.path / "results.json").exists() if ctx.is_main else None):
             log.info("%s is a finished run; returning its results", self.path)
-            return load_results(self.path / "results.json")
-        cfg, run, trainer = self.cfg, self.run, self.trainer
+            return load_results(self.path / "results.json") if ctx.is_main else None
         t_start = time.perf_counter()
         s = self._open()
         ev = self.evaluator
-        ev.rebuild_cache(run.payload(step) for step in run.done_steps())
+        if ctx.is_main:
+            ev.rebuild_cache(run.payload(step) for step in run.done_steps())
 
         # --- pre-training
         torch.manual_seed(phase_seed(cfg.seed, 0))
@@ -123,7 +141,7 @@ class LifelongExperiment:
         n_params = s.trainable_parameters()
         if not trainer.finished("pretrain") and cfg.pretrain_from:
             source = Path(cfg.pretrain_from)
-            ev.adopt(copy_pretraining(source, run, to_dict(cfg)), source=str(source))
+            ctx.on_main(lambda: ev.adopt(copy_pretraining(source, run, to_dict(cfg)), source=str(source)))
         pre_ds = [self.data.dataset(sk) for sk in self.pretrain_skills]
         if trainer.finished("pretrain"):
             phase = trainer.load_final("pretrain", s)
@@ -134,14 +152,14 @@ class LifelongExperiment:
             trainer.finish("pretrain", s, phase)
         for sk in self.pretrain_skills:
             s.register_skill(sk, self.skill_ids[sk])
-        pre_eval = run.journaled("pretrain/eval", lambda: {
-            sk: ev.entry(sk, s.learn_mode, "pretrain") for sk in self.pretrain_skills})
-        stages = [report.stage_entry(0, self.pretrain_skills, n_params, phase)]
+        pre_eval = ctx.on_main(lambda: run.journaled("pretrain/eval", lambda: {
+            sk: ev.entry(sk, s.learn_mode, "pretrain") for sk in self.pretrain_skills}))
+        stages = [report.stage_entry(0, self.pretrain_skills, n_params, phase)] if ctx.is_main else []
 
         # --- lifelong stages
         stage_evals: list[dict] = []
         if stop_after == "pretrain":
-            return self._results(pre_eval, stages, stage_evals, t_start)
+            return self._results(pre_eval, stages, stage_evals, t_start) if ctx.is_main else None
         if s.lifelong:
             s.learned(pre_ds)
             for k, skill in enumerate(self.lifelong_skills, start=1):
@@ -157,10 +175,13 @@ class LifelongExperiment:
                     phase = self._train_stage(k, skill, groups, current)
                 s.learned([current])
                 earlier = self.pretrain_skills + self.lifelong_skills[: k - 1]
-                stage_evals.append(run.journaled(f"{name}/eval", lambda: {
-                    m: {sk: ev.entry(sk, m, name) for sk in earlier} for m in s.eval_modes()}))
-                stages.append(report.stage_entry(k, [skill], n_params, phase, s.stage_facts()))
+                stage_evals.append(ctx.on_main(lambda: run.journaled(f"{name}/eval", lambda: {
+                    m: {sk: ev.entry(sk, m, name) for sk in earlier} for m in s.eval_modes()})))
+                if ctx.is_main:
+                    stages.append(report.stage_entry(k, [skill], n_params, phase, s.stage_facts()))
 
+        if not ctx.is_main:
+            return None
         weights = None
         if s.uses_prompts and s.lifelong:
             weights = run.journaled("prompt_weights",
@@ -181,14 +202,20 @@ class LifelongExperiment:
         torch.manual_seed(phase_seed(self.cfg.seed, k, salt=1))
         phase = self.trainer.train(name, s, groups, sampler, self.cfg.train.lifelong_steps, eval_skill=skill,
                                    evaluate=lambda tag: self.evaluator.entry(skill, s.learn_mode, tag=tag))
-        best_eval = phase["history"][phase["best_segment"]]["eval"]
-        phase["action_digest"] = self.evaluator.action_digest(skill, s.learn_mode)
-        if best_eval["fingerprint"] != s.fingerprint(skill, self.skill_ids[skill], s.learn_mode):
-            raise RuntimeError(f"{name}: the kept weights are not those of the best checkpoint "
-                               f"(segment {phase['best_segment']})")
-        if self.cfg.eval.test_episodes:  # the kept checkpoint on initial states that did not choose it
-            phase["test"] = self.evaluator.entry(skill, s.learn_mode, tag=f"{name}_test",
-                                                 episodes=self.cfg.eval.test_episodes, seed=self.cfg.eval.test_seed)
+
+        def kept() -> dict:  # rank 0: the kept checkpoint's digest and test episodes
+            best_eval = phase["history"][phase["best_segment"]]["eval"]
+            phase["action_digest"] = self.evaluator.action_digest(skill, s.learn_mode)
+            if best_eval["fingerprint"] != s.fingerprint(skill, self.skill_ids[skill], s.learn_mode):
+                raise RuntimeError(f"{name}: the kept weights are not those of the best checkpoint "
+                                   f"(segment {phase['best_segment']})")
+            if self.cfg.eval.test_episodes:  # the kept checkpoint on initial states that did not choose it
+                phase["test"] = self.evaluator.entry(skill, s.learn_mode, tag=f"{name}_test",
+                                                     episodes=self.cfg.eval.test_episodes,
+                                                     seed=self.cfg.eval.test_seed)
+            return phase
+
+        phase = self.ctx.on_main(kept)
         self.trainer.finish(name, s, phase)
         return phase
 

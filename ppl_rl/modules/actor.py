@@ -28,7 +28,8 @@ from torch import Tensor, nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from ppl_rl.config import ConfigError, check_choice, check_float, check_int, config_error
-from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE_HISTORY, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
+from ppl_rl.keys import (ACTION, ACTION_CHUNK, DIFFUSION_NOISE, DIFFUSION_TIMESTEP, IMAGE_HISTORY, PROMPT, STATE,
+                          STATE_HISTORY, TEXT_EMBEDDING)
 from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
 from ppl_rl.modules.attention import PROMPT_PLACEMENTS
@@ -182,6 +183,10 @@ class DiffusionPolicyConfig:
         return asdict(self)
 
 
+def _given(batch: Mapping | TensorDictBase, key) -> Tensor | None:
+    return batch.get(key, None) if isinstance(batch, TensorDictBase) else batch.get(key)
+
+
 def _get(obs: Mapping | TensorDictBase, key, expected: str) -> Tensor:
     try:
         return obs[key]
@@ -311,7 +316,10 @@ class DiffusionPolicy(nn.Module):
         """Denoising loss on a batch of demonstration windows.
 
         Args:
-            batch: holds ``ACTION [B, horizon, A]`` and the observation keys (:attr:`obs_keys`).
+            batch: holds ``ACTION [B, horizon, A]`` and the observation keys (:attr:`obs_keys`);
+                optionally the noise and timesteps to train with (``DIFFUSION_NOISE``
+                ``[B, horizon, A]``, ``DIFFUSION_TIMESTEP`` ``[B]``), else they are drawn here
+                (``randn_like`` then ``randint`` from torch's global generator).
             prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
 
         Returns:
@@ -327,8 +335,17 @@ class DiffusionPolicy(nn.Module):
         x0 = self.normalizer.normalize("action", action.to(self.device).float())
         cond = self.encode_obs(batch)
         b = x0.shape[0]
-        noise = torch.randn_like(x0)
-        t = torch.randint(0, c.num_train_timesteps, (b,), device=x0.device)
+        noise, t = _given(batch, DIFFUSION_NOISE), _given(batch, DIFFUSION_TIMESTEP)
+        if (noise is None) != (t is None):
+            raise KeyError(f"give both {DIFFUSION_NOISE!r} and {DIFFUSION_TIMESTEP!r}, or neither")
+        if noise is None:
+            noise = torch.randn_like(x0)
+            t = torch.randint(0, c.num_train_timesteps, (b,), device=x0.device)
+        elif noise.shape != x0.shape or t.shape != (b,):
+            raise ValueError(f"{DIFFUSION_NOISE!r} must be {tuple(x0.shape)} and {DIFFUSION_TIMESTEP!r} ({b},), "
+                             f"got {tuple(noise.shape)} and {tuple(t.shape)}")
+        else:
+            noise, t = noise.to(x0), t.to(x0.device)
         noisy = self.noise_scheduler.add_noise(x0, noise, t)
         pred = self.model(noisy, t, cond, prompt)
         target = noise if c.prediction_type == "epsilon" else x0

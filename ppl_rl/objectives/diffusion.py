@@ -11,7 +11,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from ppl_rl.keys import ACTION, IMAGE_HISTORY, PROMPT, STATE_HISTORY, TEXT_EMBEDDING
+from ppl_rl.keys import (ACTION, DIFFUSION_NOISE, DIFFUSION_TIMESTEP, IMAGE_HISTORY, PROMPT, STATE_HISTORY,
+                          TEXT_EMBEDDING)
 from ppl_rl.modules.actor import DiffusionPolicy
 
 __all__ = ["DiffusionLoss"]
@@ -137,6 +138,9 @@ class DiffusionLoss(LossModule):
             batch[TEXT_EMBEDDING] = tensordict.get(keys.text_embedding)
         if self.policy.image_encoder is not None:
             batch[IMAGE_HISTORY] = tensordict.get(keys.image)
+        for key in (DIFFUSION_NOISE, DIFFUSION_TIMESTEP):  # drawn by the caller (data-parallel training)
+            if key in tensordict.keys(True):
+                batch[key] = tensordict.get(key)
         out = self.policy.compute_loss(batch, prompt=prompt)
 
         result = {"loss_diffusion": out["loss"]}

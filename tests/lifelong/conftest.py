@@ -97,19 +97,24 @@ def recipe_env() -> dict:
                 OMP_NUM_THREADS=str(torch.get_num_threads()), MKL_NUM_THREADS=str(torch.get_num_threads()))
 
 
-def recipe(args: list[str]) -> list[str]:
-    return [sys.executable, str(ROOT / "recipes" / "ppl_continual.py"), *args, "quiet=true"]
+def recipe(args: list[str], nproc: int = 1) -> list[str]:
+    """The main job's command; with ``nproc > 1`` launched by torchrun (DDP over gloo)."""
+    script = [str(ROOT / "recipes" / "ppl_continual.py"), *args, "quiet=true"]
+    if nproc > 1:
+        return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}", *script]
+    return [sys.executable, *script]
 
 
-def run_until_killed(args: list[str], run_dir: Path, after: str, timeout: float = 600) -> dict:
+def run_until_killed(args: list[str], run_dir: Path, after: str, timeout: float = 600, nproc: int = 1) -> dict:
     """Runs the recipe with ``args`` as a subprocess and kills it (SIGKILL) as soon as the journal
-    step ``after`` is done; returns the journal as the kill left it.
+    step ``after`` is done; returns the journal as the kill left it. ``nproc > 1``: a torchrun
+    launch, every process of which is killed.
 
     The kill point is chosen by the journal, not by time: the step is done, and the phase it
     belongs to is not (asserted), so the resumed run has to go on from that step's checkpoint.
     """
     log = open(run_dir.parent / f"{run_dir.name}.stderr", "ab")  # a file: a full pipe would block the run
-    proc = subprocess.Popen(recipe(args), env=recipe_env(), stdout=subprocess.DEVNULL, stderr=log,
+    proc = subprocess.Popen(recipe(args, nproc), env=recipe_env(), stdout=subprocess.DEVNULL, stderr=log,
                             start_new_session=True)
     deadline = time.monotonic() + timeout
     try:
