@@ -189,6 +189,12 @@ class EvalConfig:
     #: Episodes run at once (simulators in one batched env, one policy call per chunk for all of
     #: them). Results do not depend on it (same seeds, same per-episode noise, bit for bit).
     n_envs: int = field(default=25, metadata=LIFELONG_ONLY)
+    #: Worker processes one evaluation is spread over: its episodes in as many contiguous parts,
+    #: each run in its own process with a batched env of up to ``n_envs`` simulators and
+    #: ``cores // workers`` torch threads (:mod:`ppl_rl.evaluation.workers`; the processes start
+    #: once, at the first evaluation, and serve the whole run). 1: in the training process. Results
+    #: do not depend on it (same seeds, same per-episode noise, bit for bit).
+    workers: int = field(default=1, metadata=LIFELONG_ONLY)
     #: FWT picks a stage's best checkpoint on the ``episodes`` above and scores it on the same
     #: ones (the paper's definition), an upward bias that grows with the checkpoints; the kept
     #: checkpoint is also scored on ``test_episodes`` other initial states (seeds from
@@ -539,6 +545,7 @@ def validate_config(cfg: Config) -> None:
     check_int("eval.checkpoints_per_stage", v.checkpoints_per_stage, 1)
     check_int("eval.videos", v.videos, 0, v.episodes, f"eval.episodes={v.episodes}")
     check_int("eval.n_envs", v.n_envs, 1)
+    check_int("eval.workers", v.workers, 1)
     check_int("eval.test_episodes", v.test_episodes, 0)
     check_int("eval.test_seed", v.test_seed, 0)
     if v.test_episodes and v.test_seed == v.seed:

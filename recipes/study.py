@@ -13,6 +13,12 @@ different lifelong settings) share one pre-training per seed: a run starts from 
 pre-training of ``<dir>/<method>_seed<seed>`` for a method of its family, searched in ``out`` and in
 ``pretrain_dirs=[...]`` (``share_pretraining=false`` turns this off). At the end the script writes ``<out>/RESULTS.md`` (mean and spread over seeds), the FWT/BWT
 bars and, when both PPL query variants ran, the prompt-weight figure (text vs text-flow).
+
+``study.parallel=K`` runs K runs at a time, each a main-job process pinned to its share of the
+cores (or to its own GPU with ``device=cuda``), its output in ``<out>/logs/<run>.log``; a run
+that shares another's pre-training starts once that pre-training has finished
+(:mod:`ppl_rl.launch`). A run's numbers depend on its thread count, so ``K`` is part of what makes
+a study reproducible to the bit.
 """
 
 from __future__ import annotations
@@ -30,10 +36,9 @@ def main(argv: list[str] | None = None) -> Path:
     from ppl_rl.cli import user_errors
     from ppl_rl.config import config_error
     from ppl_rl.lifelong.loop import LifelongExperiment
-    from ppl_rl.study import write_study_report
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    study_keys = {"methods", "seeds", "out", "tag", "pretrain_dirs", "share_pretraining"}
+    study_keys = {"methods", "seeds", "out", "tag", "pretrain_dirs", "share_pretraining", "study.parallel"}
     rest = [a for a in argv if a.split("=", 1)[0] not in study_keys]
     with user_errors():
         study = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in study_keys])
@@ -43,6 +48,9 @@ def main(argv: list[str] | None = None) -> Path:
         except (TypeError, ValueError):
             raise config_error("seeds", study.get("seeds"),
                                "must be a list of integers, written [0,1,2]") from None
+        parallel = OmegaConf.select(study, "study.parallel", default=1)
+        if not isinstance(parallel, int) or isinstance(parallel, bool) or parallel < 1:
+            raise config_error("study.parallel", parallel, "must be an integer >= 1 (runs at a time)")
     out = Path(study.get("out", "runs/study"))
     share = bool(study.get("share_pretraining", True))
     search = [out, *[Path(d) for d in study.get("pretrain_dirs", [])]]
@@ -52,8 +60,16 @@ def main(argv: list[str] | None = None) -> Path:
     # text encoder depends on settings common to all runs, so it is loaded once.
     for i, (method, seed) in enumerate((m, s) for m in methods for s in seeds):
         run_dir = out / f"{method}_seed{seed}"
-        _common.parse_args([*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}"],
-                           text_encoder=(i == 0))
+        cfg, _ = _common.parse_args([*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}"],
+                                    text_encoder=(i == 0))
+    if parallel > 1:
+        with user_errors():
+            from ppl_rl.launch import slot_environment
+
+            for slot in range(parallel):  # more runs at a time than cores or GPUs: refused now
+                slot_environment(slot, parallel, cfg.device)
+        runs = _run_parallel(methods, seeds, rest, out, search if share else None, parallel, cfg.device)
+        return _report(runs, out, argv)
     runs = []
     for method in methods:
         for seed in seeds:
@@ -68,11 +84,41 @@ def main(argv: list[str] | None = None) -> Path:
                                      progress=not flags["quiet"])
             runs.append(exp.run_all())
             print(f"finished {method} seed {seed}: {exp.path}", flush=True)
+    return _report(runs, out, argv)
+
+
+def _report(runs: list[dict], out: Path, argv: list[str]) -> Path:
+    from ppl_rl.study import write_study_report
+
     report = write_study_report(runs, out, command="python recipes/study.py " + " ".join(argv))
     print(report.read_text())
     (out / "runs.json").write_text(json.dumps([str(out / f"{r['method']}_seed{r['config']['seed']}")
                                                for r in runs], indent=1))
     return report
+
+
+def _run_parallel(methods, seeds, rest, out: Path, search: list[Path] | None, parallel: int, device: str) -> list[dict]:
+    """The grid as subprocesses, ``parallel`` at a time (:func:`ppl_rl.launch.run_grid`)."""
+    from ppl_rl.launch import PlannedRun, run_grid
+    from ppl_rl.lifelong.strategies import pretraining_kin
+    from ppl_rl.results import load_results
+
+    planned: list[PlannedRun] = []
+    for method in methods:
+        for seed in seeds:
+            run_dir = out / f"{method}_seed{seed}"
+            run = PlannedRun(method, seed, run_dir, [*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}"])
+            if search is not None:
+                run.pretrain_from = _pretraining_source(run_dir, method, seed, search)
+                if run.pretrain_from is None:  # a run of this grid, earlier in it, that pre-trains alike
+                    run.waits_for = next((q for q in planned if q.seed == seed and q.method in pretraining_kin(method)
+                                          and q.pretrain_from is None), None)
+                    run.pretrain_from = run.waits_for.run_dir if run.waits_for else None
+                else:  # the source may be a run of this grid that is not finished yet
+                    run.waits_for = next((q for q in planned if q.run_dir == run.pretrain_from), None)
+            planned.append(run)
+    run_grid(planned, parallel, device, script=Path(__file__).with_name("ppl_continual.py"), log_dir=out / "logs")
+    return [load_results(r.run_dir / "results.json") for r in planned]
 
 
 def _pretraining_source(run_dir: Path, method: str, seed: int, search: list[Path]) -> Path | None:

@@ -1,4 +1,5 @@
-"""Collector-driven evaluation of policies over fixed, seeded initial states."""
+"""Collector-driven evaluation of policies over fixed, seeded initial states, in one process or
+spread over worker processes (:mod:`ppl_rl.evaluation.workers`)."""
 
 from __future__ import annotations
 
@@ -11,13 +12,25 @@ from ppl_rl.evaluation.evaluate import (
     wilson_interval,
 )
 from ppl_rl.evaluation.video import write_video
+from ppl_rl.evaluation.workers import (
+    EvalWorkers,
+    UnpicklablePolicyError,
+    evaluate_policy_parallel,
+    portable_policy,
+    split_episodes,
+)
 
 __all__ = [
     "EpisodeSeeder",
     "EvalResult",
+    "EvalWorkers",
+    "UnpicklablePolicyError",
     "episode_seeds",
     "evaluate_policy",
+    "evaluate_policy_parallel",
     "evaluate_skills",
+    "portable_policy",
+    "split_episodes",
     "wilson_interval",
     "write_video",
 ]

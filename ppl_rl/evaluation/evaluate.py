@@ -284,6 +284,7 @@ def evaluate_policy(
     progress: bool = True,
     video_fps: int = 20,
     desc: str | None = None,
+    episodes: range | None = None,
 ) -> EvalResult:
     """Success rate of ``policy`` over a fixed, seeded set of initial states.
 
@@ -307,6 +308,11 @@ def evaluate_policy(
         progress: show a tqdm bar over episodes.
         video_fps: frames per second of the videos.
         desc: progress-bar label.
+        episodes: which of the ``n_episodes`` episodes to run, a ``range`` with step 1 inside
+            ``[0, n_episodes)`` (default: all). Episode ``e`` keeps its seed and its video name
+            whichever others run, so the results of the parts of a split list put end to end are
+            the result of the whole (:mod:`ppl_rl.evaluation.workers`); the result holds these
+            episodes only.
 
     Returns:
         An :class:`EvalResult`. An episode succeeds if any step of it reports
@@ -326,11 +332,18 @@ def evaluate_policy(
         raise ValueError(f"n_video must lie in [0, n_episodes={n_episodes}], got {n_video}.")
     if n_video and video_dir is None:
         raise ValueError("n_video > 0 needs a video_dir.")
-    seeds = episode_seeds(seed, skill, n_episodes)
+    episodes = range(n_episodes) if episodes is None else episodes
+    if not (isinstance(episodes, range) and episodes.step == 1
+            and 0 <= episodes.start < episodes.stop <= n_episodes):
+        raise ValueError(f"episodes must be a non-empty range with step 1 inside [0, {n_episodes}), "
+                         f"got {episodes!r}.")
+    first = episodes.start
+    seeds = episode_seeds(seed, skill, episodes.stop)[first:]
+    n = len(seeds)
     own_env = not isinstance(env_fn, EnvBase)
     if not own_env and env_fn.batch_size:
         return _evaluate_batched(policy, env_fn, seeds, max_steps=max_steps, video_dir=video_dir, n_video=n_video,
-                                 skill=skill, progress=progress, video_fps=video_fps, desc=desc)
+                                 skill=skill, progress=progress, video_fps=video_fps, desc=desc, first=first)
     base_env = env_fn() if own_env else env_fn
     if not isinstance(base_env, EnvBase):
         raise TypeError(f"env_fn must build a torchrl EnvBase, got {type(base_env).__name__}.")
@@ -359,7 +372,7 @@ def evaluate_policy(
     if was_training:
         policy.eval()
     t0 = time.perf_counter()
-    bar = tqdm(total=n_episodes, desc=desc or f"eval {skill}", disable=not progress, leave=False)
+    bar = tqdm(total=n, desc=desc or f"eval {skill}", disable=not progress, leave=False)
     collector = None
     # fork_rng: torch's global generator is re-seeded per episode; the caller's RNG state
     # (training) must come out of evaluation untouched.
@@ -389,7 +402,7 @@ def evaluate_policy(
                         by_seed[s].append(traj)
                         n_done += 1
                         bar.update(1)
-                if n_done >= n_episodes:
+                if n_done >= n:
                     break
         finally:
             bar.close()
@@ -405,7 +418,7 @@ def evaluate_policy(
     lengths: list[int] = []
     videos: list[str] = []
     digests: list[str] = []
-    for e, s in enumerate(seeds):
+    for e, s in enumerate(seeds, start=first):
         traj = by_seed[s].pop(0)
         ok = bool(traj.get(("next", keys.SUCCESS)).any())
         successes.append(ok)
@@ -416,12 +429,12 @@ def evaluate_policy(
             name = f"{skill}_ep{e:03d}_seed{s}_{'ok' if ok else 'fail'}.mp4"
             videos.append(str(write_video(frames, Path(video_dir) / name, fps=video_fps)))
     k = int(sum(successes))
-    lo, hi = wilson_interval(k, n_episodes)
+    lo, hi = wilson_interval(k, n)
     return EvalResult(
-        success_rate=k / n_episodes,
+        success_rate=k / n,
         ci_low=lo,
         ci_high=hi,
-        n=n_episodes,
+        n=n,
         successes=successes,
         episode_lengths=lengths,
         seeds=seeds,
@@ -452,7 +465,7 @@ def _set_episode_seeds(policy: Policy, seeds: Sequence[int]) -> None:
 
 
 def _evaluate_batched(policy: Policy, env: EnvBase, seeds: list[int], max_steps: int | None, video_dir, n_video: int,
-                      skill, progress: bool, video_fps: int, desc: str | None) -> EvalResult:
+                      skill, progress: bool, video_fps: int, desc: str | None, first: int = 0) -> EvalResult:
     """:func:`evaluate_policy` over an env of batch size ``[N]``: N episodes at a time, in lock step.
 
     Round ``r`` seeds element ``i`` with ``seeds[r * N + i]`` (the last round repeats its last
@@ -499,7 +512,7 @@ def _evaluate_batched(policy: Policy, env: EnvBase, seeds: list[int], max_steps:
                 done = td.get(("next", keys.DONE)).reshape(n_envs, td.shape[1])
                 ok = td.get(("next", keys.SUCCESS)).reshape(n_envs, td.shape[1]).any(-1)
                 for i, s in enumerate(chunk):
-                    e = start + i
+                    e = first + start + i  # the episode's index in the whole list (video names)
                     length = int(done[i].int().argmax()) + 1 if bool(done[i].any()) else td.shape[1]
                     successes.append(bool(ok[i]))
                     lengths.append(length)

@@ -4,12 +4,15 @@ Every evaluation of the stage loop goes through :class:`StageEvaluator`. A resul
 policy's fingerprint (:meth:`~ppl_rl.lifelong.strategies.Strategy.fingerprint`: every tensor it
 computes with, bit for bit): a policy already evaluated on the same seeded episodes is not run
 again, its earlier result is reused and the entry says where it comes from (``reused_from``).
+With ``eval.workers > 1`` an evaluation's episodes are spread over worker processes that start at
+the first evaluation and serve the run (:mod:`ppl_rl.evaluation.workers`; the same results).
 """
 
 from __future__ import annotations
 
 import hashlib
 from collections.abc import Iterable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +29,8 @@ class StageEvaluator:
     """Evaluates one strategy's policies on the run's skills.
 
     Args:
-        cfg: the experiment configuration (``eval.*``: episodes, seed, videos, batched envs).
+        cfg: the experiment configuration (``eval.*``: episodes, seed, videos, batched envs,
+            worker processes).
         strategy: the method, with its current weights.
         data: the run's data (the text encoder, the probe windows of the action digests).
         suite: the skill suite (skill horizons).
@@ -37,6 +41,7 @@ class StageEvaluator:
         >>> ev = StageEvaluator(cfg, strategy, data, suite, run_path / "videos")  # doctest: +SKIP
         >>> entry = ev.entry("grasp_cube", "open", tag="pretrain")  # doctest: +SKIP
         >>> entry["success_rate"], entry["fingerprint"]  # doctest: +SKIP
+        >>> ev.close()  # the worker processes, with eval.workers > 1  # doctest: +SKIP
     """
 
     def __init__(self, cfg: Config, strategy: Strategy, data: SkillData, suite: Any, video_root: Path,
@@ -48,6 +53,13 @@ class StageEvaluator:
         self.video_root = Path(video_root)
         self.progress = progress
         self._cache: dict[tuple, dict] = {}
+        self._workers = None  # the EvalWorkers pool, started at the first parallel evaluation
+
+    def close(self) -> None:
+        """Stops the evaluation worker processes, if any (the next evaluation starts new ones)."""
+        if self._workers is not None:
+            self._workers.close()
+            self._workers = None
 
     def _key(self, skill: str, fingerprint: str, episodes: int | None = None, seed: int | None = None) -> tuple:
         return (skill, fingerprint, episodes or self.cfg.eval.episodes,
@@ -65,8 +77,9 @@ class StageEvaluator:
     def evaluate(self, skill: str, mode: str, episodes: int | None = None, lighting: str | None = None,
                  tag: str = "eval", seed: int | None = None):
         """Runs the seeded evaluation episodes of ``skill`` (``eval.episodes`` from ``eval.seed``,
-        unless given); returns the ``EvalResult``."""
-        from ppl_rl.evaluation import evaluate_policy
+        unless given); returns the ``EvalResult``. With ``eval.workers > 1`` the episodes are split
+        over that many worker processes (the same result, bit for bit)."""
+        from ppl_rl.evaluation import EvalWorkers, evaluate_policy, evaluate_policy_parallel
 
         cfg = self.cfg
         # seed=None: the evaluator reseeds the global generator at every episode, so each episode
@@ -74,14 +87,22 @@ class StageEvaluator:
         policy = self._policy(skill, mode, seed=None)
         n = episodes or cfg.eval.episodes
         videos = min(cfg.eval.videos, n)
+        seed = cfg.eval.seed if seed is None else seed
+        run = {"skill": self.data.skill_ids[skill], "progress": self.progress,
+               "desc": f"eval {skill} ({mode})", "n_video": videos,
+               "video_dir": self.video_root / tag / mode if videos else None}
         # Images only where something reads them (flow, videos): rendering is most of an env step.
-        env = make_policy_env(cfg, skill, lighting=lighting, with_flow=self.data.with_flow,
-                              render=bool(videos), n_envs=min(cfg.eval.n_envs, n))
+        make_env = partial(make_policy_env, cfg, skill, lighting=lighting, with_flow=self.data.with_flow,
+                           render=bool(videos))
+        if cfg.eval.workers > 1:
+            if self._workers is None:
+                self._workers = EvalWorkers(cfg.eval.workers)
+            return evaluate_policy_parallel(policy, make_env, n, seed, workers=self._workers,
+                                            n_envs=cfg.eval.n_envs,
+                                            instructions=[self.suite.skill(skill).instruction], **run)
+        env = make_env(n_envs=min(cfg.eval.n_envs, n))
         try:
-            return evaluate_policy(policy, env, n, seed=cfg.eval.seed if seed is None else seed,
-                                   skill=self.data.skill_ids[skill],
-                                   progress=self.progress, desc=f"eval {skill} ({mode})", n_video=videos,
-                                   video_dir=self.video_root / tag / mode if videos else None)
+            return evaluate_policy(policy, env, n, seed=seed, **run)
         finally:
             env.close()
 

@@ -120,17 +120,25 @@ class LifelongExperiment:
 
         A finished run (``results.json`` present) is not recomputed: its results are returned.
         """
-        from ppl_rl.data.dataset import MultiSkillDataset
         from ppl_rl.results import load_results
 
         if stop_after not in (None, "pretrain"):
             raise ValueError(f"stop_after must be None or 'pretrain', got {stop_after!r}")
-        cfg, run, trainer, ctx = self.cfg, self.run, self.trainer, self.ctx
+        ctx = self.ctx
         if ctx.broadcast((self.path / "results.json").exists() if ctx.is_main else None):
             log.info("%s is a finished run; returning its results", self.path)
             return load_results(self.path / "results.json") if ctx.is_main else None
         t_start = time.perf_counter()
-        s = self._open()
+        self._open()
+        try:
+            return self._run_all(stop_after, t_start)
+        finally:
+            self.evaluator.close()  # its worker processes (eval.workers > 1), if any
+
+    def _run_all(self, stop_after: str | None, t_start: float) -> dict | None:
+        from ppl_rl.data.dataset import MultiSkillDataset
+
+        cfg, run, trainer, ctx, s = self.cfg, self.run, self.trainer, self.ctx, self.strategy
         ev = self.evaluator
         if ctx.is_main:
             ev.rebuild_cache(run.payload(step) for step in run.done_steps())
@@ -175,8 +183,8 @@ class LifelongExperiment:
                     phase = self._train_stage(k, skill, groups, current)
                 s.learned([current])
                 earlier = self.pretrain_skills + self.lifelong_skills[: k - 1]
-                stage_evals.append(ctx.on_main(lambda: run.journaled(f"{name}/eval", lambda: {
-                    m: {sk: ev.entry(sk, m, name) for sk in earlier} for m in s.eval_modes()})))
+                stage_evals.append(ctx.on_main(lambda name=name, earlier=earlier: run.journaled(
+                    f"{name}/eval", lambda: {m: {sk: ev.entry(sk, m, name) for sk in earlier} for m in s.eval_modes()})))
                 if ctx.is_main:
                     stages.append(report.stage_entry(k, [skill], n_params, phase, s.stage_facts()))
 

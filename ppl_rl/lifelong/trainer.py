@@ -29,8 +29,8 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from ppl_rl.builders import make_optimizer, segment_bounds
 from ppl_rl import distributed
+from ppl_rl.builders import make_optimizer, segment_bounds
 from ppl_rl.config import Config
 from ppl_rl.lifelong.strategies import ParamGroups, Strategy
 from ppl_rl.rundir import RunDir

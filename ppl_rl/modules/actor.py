@@ -28,11 +28,20 @@ from torch import Tensor, nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from ppl_rl.config import ConfigError, check_choice, check_float, check_int, config_error
-from ppl_rl.keys import (ACTION, ACTION_CHUNK, DIFFUSION_NOISE, DIFFUSION_TIMESTEP, IMAGE_HISTORY, PROMPT, STATE,
-                          STATE_HISTORY, TEXT_EMBEDDING)
+from ppl_rl.keys import (
+    ACTION,
+    ACTION_CHUNK,
+    DIFFUSION_NOISE,
+    DIFFUSION_TIMESTEP,
+    IMAGE_HISTORY,
+    PROMPT,
+    STATE,
+    STATE_HISTORY,
+    TEXT_EMBEDDING,
+)
+from ppl_rl.modules.attention import PROMPT_PLACEMENTS
 from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
-from ppl_rl.modules.attention import PROMPT_PLACEMENTS
 from ppl_rl.modules.transformer import PROMPT_TARGETS, PromptDiT
 
 __all__ = ["EMA", "PREDICTION_TYPES", "DiffusionActor", "DiffusionPolicy", "DiffusionPolicyConfig",

@@ -297,6 +297,23 @@ class TextEmbedding(TensorDictModuleBase):
     def clear_cache(self) -> None:
         self._cache.clear()
 
+    def frozen_table(self, instructions: Sequence[str]) -> FrozenTextTable:
+        """A light stand-in for this module that knows only ``instructions``.
+
+        It holds their embeddings (the very tensors :meth:`embed` returns, so its outputs are
+        bit for bit this module's) and no encoder: a few kilobytes to pickle instead of the
+        transformer, for policies sent to evaluation worker processes
+        (:mod:`ppl_rl.evaluation.workers`). Same keys, dtype and device as this module.
+
+        Args:
+            instructions: every instruction the stand-in will be asked for.
+
+        Returns:
+            A :class:`FrozenTextTable`.
+        """
+        names = list(dict.fromkeys(instructions))
+        return FrozenTextTable(names, self.embed(names), in_keys=self.in_keys, out_keys=self.out_keys)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes ``TEXT_EMBEDDING`` ``[*shape, Dt]`` for the instruction(s) of ``tensordict``."""
         in_key, out_key = self.in_keys[0], self.out_keys[0]
@@ -310,6 +327,69 @@ class TextEmbedding(TensorDictModuleBase):
 
     def extra_repr(self) -> str:
         return f"encoder={self.encoder_name!r}, model={self.model_name!r}, dim={self.embed_dim}"
+
+
+class FrozenTextTable(TensorDictModuleBase):
+    """``INSTRUCTION`` -> ``TEXT_EMBEDDING`` from a fixed table of precomputed embeddings.
+
+    Built by :meth:`TextEmbedding.frozen_table`; an instruction outside the table is an error
+    (never a silent zero or a wrong row).
+
+    Args:
+        instructions: the known instructions, one per row of ``embeddings``.
+        embeddings: float ``[K, Dt]``.
+        in_keys: instruction key. Default ``[INSTRUCTION]``.
+        out_keys: embedding key. Default ``[TEXT_EMBEDDING]``.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> text = TextEmbedding("tiny-clip")
+        >>> table = text.frozen_table(["grasp the cube"])
+        >>> td = TensorDict({INSTRUCTION: "grasp the cube"}, [])
+        >>> bool((table(td.clone())[TEXT_EMBEDDING] == text(td)[TEXT_EMBEDDING]).all())
+        True
+    """
+
+    def __init__(self, instructions: Sequence[str], embeddings: torch.Tensor,
+                 in_keys: Sequence[NestedKey] | None = None,
+                 out_keys: Sequence[NestedKey] | None = None) -> None:
+        super().__init__()
+        self.instructions = [str(t) for t in instructions]
+        if embeddings.ndim != 2 or embeddings.shape[0] != len(self.instructions):
+            raise ValueError(f"FrozenTextTable: {len(self.instructions)} instructions but embeddings of "
+                             f"shape {list(embeddings.shape)}")
+        if len(set(self.instructions)) != len(self.instructions):
+            raise ValueError("FrozenTextTable: repeated instructions")
+        self.in_keys = [INSTRUCTION] if in_keys is None else list(in_keys)
+        self.out_keys = [TEXT_EMBEDDING] if out_keys is None else list(out_keys)
+        self.register_buffer("table", embeddings.detach().clone())
+        self._rows = {t: i for i, t in enumerate(self.instructions)}
+        self.embed_dim = int(embeddings.shape[1])
+
+    def embed(self, texts: Sequence[str]) -> torch.Tensor:
+        """Embeddings of ``texts`` as ``[N, Dt]``, as :meth:`TextEmbedding.embed` gives them."""
+        if isinstance(texts, str):
+            raise TypeError("FrozenTextTable.embed expects a list of strings; wrap a single one in a list")
+        rows = []
+        for t in texts:
+            if t not in self._rows:
+                raise KeyError(f"FrozenTextTable: instruction {t!r} is not in the table; it holds "
+                               f"{self.instructions}")
+            rows.append(self._rows[t])
+        return self.table[torch.tensor(rows, dtype=torch.long, device=self.table.device)]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes ``TEXT_EMBEDDING`` ``[*shape, Dt]`` for the instruction(s) of ``tensordict``."""
+        in_key, out_key = self.in_keys[0], self.out_keys[0]
+        value = tensordict.get(in_key, None)
+        if value is None:
+            raise KeyError(f"FrozenTextTable: {in_key!r} not found in {tensordict}")
+        texts, shape = _flatten_strings(value, in_key)
+        tensordict.set(out_key, self.embed(texts).reshape(*shape, self.embed_dim))
+        return tensordict
+
+    def extra_repr(self) -> str:
+        return f"instructions={self.instructions}, dim={self.embed_dim}"
 
 
 def _flatten_strings(value: Any, key: NestedKey) -> tuple[list[str], tuple[int, ...]]:

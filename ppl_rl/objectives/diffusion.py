@@ -11,8 +11,15 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from ppl_rl.keys import (ACTION, DIFFUSION_NOISE, DIFFUSION_TIMESTEP, IMAGE_HISTORY, PROMPT, STATE_HISTORY,
-                          TEXT_EMBEDDING)
+from ppl_rl.keys import (
+    ACTION,
+    DIFFUSION_NOISE,
+    DIFFUSION_TIMESTEP,
+    IMAGE_HISTORY,
+    PROMPT,
+    STATE_HISTORY,
+    TEXT_EMBEDDING,
+)
 from ppl_rl.modules.actor import DiffusionPolicy
 
 __all__ = ["DiffusionLoss"]
