@@ -100,6 +100,7 @@ class SkillData:
                 seed=self.cfg.seed * DATASET_SEED_FACTOR + self.skill_ids[skill],
                 with_flow=self.with_flow, action_label=self.cfg.data.action_label,
                 with_image=self.cfg.policy.use_image, state_dims=policy_state_dims(self.cfg),
+                device=self.cfg.device,
             )
         return self._datasets[skill]
 
