@@ -12,6 +12,10 @@ import json
 import subprocess
 
 from conftest import comparable, recipe, recipe_env
+from test_retention import _evaluate_afresh, _when_learned
+
+from ppl_rl.config import load_config
+from ppl_rl.lifelong.loop import LifelongExperiment
 
 SHORTER = ["train.pretrain_steps=200", "train.lifelong_steps=100"]
 
@@ -43,3 +47,10 @@ def test_two_process_run_writes_once_and_resumes_after_a_kill(fast):
     done = fast.journal(killed)
     for step, entry in at_kill.items():
         assert done[step] == entry, f"{step} was recomputed after the kill"
+
+    # The old skills of the 2-process run, re-run afresh (no cache) in this process, act as learned.
+    exp = LifelongExperiment(load_config(_args(fast, full)), progress=False)
+    strategy, _ = exp.restore()
+    for skill, then in _when_learned(uninterrupted).items():
+        now = _evaluate_afresh(exp, strategy, skill, "open")
+        assert (now["action_digests"], now["successes"]) == (then["action_digests"], then["successes"]), skill
