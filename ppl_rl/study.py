@@ -9,6 +9,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 
 def _fmt(values: Sequence[float | None]) -> str:
     vals = [v for v in values if v is not None]
@@ -42,7 +44,8 @@ def lifelong_table(runs: Sequence[Mapping[str, Any]]) -> str:
     """FWT per lifelong skill and average, BWT, NBT, AUC per (method, mode)."""
     groups = _group(runs)
     skills = runs[0]["skills"]["lifelong"]
-    head = ["method", "seeds", *[f"FWT {s}" for s in skills], "FWT avg", "BWT", "NBT", "AUC", "BWT pretrain"]
+    head = ["method", "seeds", *[f"FWT {s}" for s in skills], "FWT avg", "FWT test avg", "BWT", "NBT", "AUC",
+            "BWT pretrain"]
     lines = ["| " + " | ".join(head) + " |", "|---|---:|" + "---:|" * (len(head) - 2)]
     for method, rs in groups.items():
         modes = _modes(rs)
@@ -50,7 +53,8 @@ def lifelong_table(runs: Sequence[Mapping[str, Any]]) -> str:
             # A mode may have been evaluated for some seeds only (``prompt.modes``).
             lr = [r["lifelong"][mode] for r in rs if mode in r["lifelong"]]
             cells = [_fmt([x["fwt"]["per_skill"][s] for x in lr]) for s in skills]
-            cells += [_fmt([x["fwt"]["mean"] for x in lr]), _fmt([x["bwt"]["mean"] for x in lr]),
+            tests = [r["fwt_test"]["mean"] for r in rs if mode in r["lifelong"] and "fwt_test" in r]
+            cells += [_fmt([x["fwt"]["mean"] for x in lr]), _fmt(tests), _fmt([x["bwt"]["mean"] for x in lr]),
                       _fmt([x["nbt"]["mean"] for x in lr]), _fmt([x["auc"]["mean"] for x in lr]),
                       _fmt([x["bwt_pretrain"] for x in lr])]
             label = method if len(modes) == 1 else f"{method} ({mode})"
@@ -93,6 +97,110 @@ def cost_table(runs: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+#: Quantities whose differences between methods the report bootstraps: per-episode successes of
+#: the kept FWT checkpoints (on the episodes that chose them, and on the test episodes), and of
+#: the pre-trained policy on the pre-training skills.
+QUANTITIES = ("fwt", "fwt_test", "pretrain")
+#: Comparisons of the report, ``(row, against, quantities)``, made where both rows ran: the
+#: paper's goals (PPL against LoRA and sequential on new skills; PPL >= MoE >= DiT in
+#: pre-training; the text-flow query against the text-only one).
+_LIFELONG = ("fwt", "fwt_test")
+COMPARISONS = (("ppl", "lora", _LIFELONG), ("ppl", "sequential", _LIFELONG), ("ppl", "er", _LIFELONG),
+               ("lora", "sequential", _LIFELONG), ("ppl", "ppl_text", (*_LIFELONG, "pretrain")),
+               ("ppl", "moe", ("pretrain",)), ("moe", "multitask", ("pretrain",)), ("ppl", "multitask", ("pretrain",)))
+
+
+def episode_successes(run: Mapping[str, Any], quantity: str) -> tuple[np.ndarray, list[list[int]]] | None:
+    """Per-episode successes ``[skills, episodes]`` of one run and their initial-state seeds.
+
+    Args:
+        run: a ``results.json``.
+        quantity: ``fwt`` (each lifelong skill's kept checkpoint, on the episodes that chose it),
+            ``fwt_test`` (the same checkpoint on the test episodes) or ``pretrain`` (the
+            pre-trained policy on the pre-training skills).
+
+    Returns:
+        ``(successes, seeds)``, or ``None`` when the run has no such episodes.
+    """
+    if quantity == "pretrain":
+        entries = [run["pretrain"]["per_skill"][sk] for sk in run["skills"]["pretrain"]]
+    elif quantity in ("fwt", "fwt_test"):
+        stages = run["stages"][1:]
+        if not stages or not run["lifelong"]:
+            return None
+        if quantity == "fwt":
+            entries = [st["checkpoints"][st["best_segment"]] for st in stages]
+        elif all("test" in st for st in stages):
+            entries = [st["test"] for st in stages]
+        else:
+            return None
+    else:
+        raise ValueError(f"unknown quantity {quantity!r}; valid: {QUANTITIES}")
+    if len({len(e["successes"]) for e in entries}) != 1:
+        raise ValueError(f"{run['method']}: skills with different episode counts cannot be bootstrapped together")
+    return np.array([e["successes"] for e in entries], dtype=np.float64), [list(e["seeds"]) for e in entries]
+
+
+def paired_bootstrap(a: Sequence[np.ndarray], b: Sequence[np.ndarray], n_boot: int = 10000, seed: int = 0,
+                     level: float = 0.95) -> dict[str, float]:
+    """Bootstrap interval of ``mean(a) - mean(b)`` over training seeds and episodes, paired.
+
+    ``a[i]`` and ``b[i]`` are the per-episode successes ``[skills, episodes]`` of the two methods
+    at training seed ``i``, on the same initial states (episode ``e`` of a skill starts from the
+    same state for every method). Each bootstrap draw resamples the training seeds with
+    replacement (when there are several), then, within each drawn seed and skill, the episodes
+    with replacement, the same draws for both methods: the two-level resampling carries the
+    seed-to-seed and the episode-to-episode variation, and the pairing removes the variation of
+    the initial states that both methods share.
+
+    Returns:
+        ``{"diff", "low", "high", "p_gt_0", "seeds", "episodes"}``: the observed difference, the
+        percentile interval at ``level``, the fraction of draws with a positive difference, and
+        the numbers of seeds and episodes per skill.
+    """
+    a_, b_ = np.stack(a), np.stack(b)
+    if a_.shape != b_.shape:
+        raise ValueError(f"paired_bootstrap needs equal shapes, got {a_.shape} and {b_.shape}")
+    n_seeds, n_skills, n_eps = a_.shape
+    rng = np.random.default_rng(seed)
+    diffs = np.empty(n_boot)
+    d = a_ - b_
+    for i in range(n_boot):
+        s_idx = rng.integers(0, n_seeds, n_seeds) if n_seeds > 1 else np.zeros(1, dtype=int)
+        e_idx = rng.integers(0, n_eps, (len(s_idx), n_skills, n_eps))
+        diffs[i] = np.take_along_axis(d[s_idx], e_idx, axis=2).mean()
+    tail = (1 - level) / 2
+    low, high = np.quantile(diffs, [tail, 1 - tail])
+    return {"diff": float(d.mean()), "low": float(low), "high": float(high), "p_gt_0": float((diffs > 0).mean()),
+            "seeds": n_seeds, "episodes": n_eps}
+
+
+def difference_table(runs: Sequence[Mapping[str, Any]], comparisons: Sequence[tuple] = COMPARISONS,
+                     n_boot: int = 10000) -> str:
+    """Differences between rows (method or label) with paired bootstrap intervals.
+
+    Only training seeds both rows have are compared, and only where their episodes start from the
+    same initial states (checked through the stored episode seeds).
+    """
+    groups = _group(runs)
+    lines = ["| comparison | quantity | seeds | episodes per skill | difference | 95% interval | P(difference > 0) |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    for row, other, quantities in comparisons:
+        if row not in groups or other not in groups:
+            continue
+        by_seed = {k: {r["config"]["seed"]: r for r in groups[k]} for k in (row, other)}
+        seeds = sorted(set(by_seed[row]) & set(by_seed[other]))
+        for q in quantities:
+            pairs = [(episode_successes(by_seed[row][s], q), episode_successes(by_seed[other][s], q)) for s in seeds]
+            pairs = [(x, y) for x, y in pairs if x is not None and y is not None]
+            if not pairs or any(x[1] != y[1] for x, y in pairs):
+                continue
+            res = paired_bootstrap([x[0] for x, _ in pairs], [y[0] for _, y in pairs], n_boot=n_boot)
+            lines.append(f"| {row} - {other} | {q} | {res['seeds']} | {res['episodes']} | {res['diff']:+.3f} | "
+                         f"[{res['low']:+.3f}, {res['high']:+.3f}] | {res['p_gt_0']:.2f} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, command: str = "") -> Path:
     """Writes ``<out>/RESULTS.md`` and the study figures; returns the markdown path."""
     from ppl_rl import plotting
@@ -118,6 +226,13 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
     lifelong = [r for r in runs if r["lifelong"]]
     if lifelong:
         parts += ["", "## Lifelong learning", "", lifelong_table(lifelong)]
+    diffs = difference_table(runs)
+    if diffs:
+        parts += ["", "## Differences between methods (paired bootstrap over seeds and episodes)", "",
+                  "`fwt`: each lifelong skill's kept checkpoint on the episodes that chose it (the paper's "
+                  "FWT, biased upwards); `fwt_test`: the same checkpoints on separate test episodes; "
+                  "`pretrain`: the pre-trained policy on the pre-training skills. Means over skills, "
+                  "episodes and seeds.", "", diffs]
     parts += ["", "## Cost", "", cost_table(runs)]
     if lifelong:
         bars = plotting.plot_study_bars(transfer_rows(lifelong), out / "transfer_bars.png")

@@ -1,0 +1,67 @@
+"""Paired bootstrap of differences between methods, over training seeds and episodes."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from ppl_rl.study import difference_table, episode_successes, paired_bootstrap
+
+
+def test_identical_methods_differ_by_exactly_zero():
+    a = [np.random.default_rng(i).integers(0, 2, (5, 50)).astype(float) for i in range(3)]
+    res = paired_bootstrap(a, a, n_boot=500)
+    assert res["diff"] == res["low"] == res["high"] == 0.0 and res["p_gt_0"] == 0.0
+
+
+def test_always_against_never_is_one():
+    res = paired_bootstrap([np.ones((2, 10))], [np.zeros((2, 10))], n_boot=200)
+    assert (res["diff"], res["low"], res["high"], res["p_gt_0"]) == (1.0, 1.0, 1.0, 1.0)
+    assert (res["seeds"], res["episodes"]) == (1, 10)
+
+
+def test_interval_covers_the_true_difference_at_the_binomial_width():
+    rng = np.random.default_rng(0)
+    a = [(rng.random((5, 50)) < 0.6).astype(float) for _ in range(3)]
+    b = [(rng.random((5, 50)) < 0.5).astype(float) for _ in range(3)]
+    res = paired_bootstrap(a, b, n_boot=2000)
+    assert res["low"] < 0.1 < res["high"]
+    # Two independent proportions over 750 episodes each: sd of the difference about 0.026.
+    assert 0.06 < res["high"] - res["low"] < 0.16
+
+
+def test_pairing_removes_the_shared_variation_of_initial_states():
+    rng = np.random.default_rng(1)
+    a = (rng.random((5, 50)) < 0.5).astype(float)
+    b = a.copy()
+    b[0, :5] = 1 - b[0, :5]  # the methods disagree on 5 of 250 episodes
+    res = paired_bootstrap([a], [b], n_boot=2000)
+    assert res["high"] - res["low"] < 0.04  # unpaired, it would be about 0.17
+
+
+def _run(method: str, seed: int, fwt: list[list[int]], test: list[list[int]] | None = None, states=None):
+    states = states or [list(range(len(fwt[0])))] * len(fwt)
+    stages = [{"checkpoints": [{"successes": [0] * len(s), "seeds": st}, {"successes": s, "seeds": st}],
+               "best_segment": 1, **({"test": {"successes": test[k], "seeds": st}} if test else {})}
+              for k, (s, st) in enumerate(zip(fwt, states))]
+    return {"method": method, "config": {"seed": seed}, "lifelong": {"open": {}},
+            "skills": {"pretrain": ["p"], "lifelong": [f"s{k}" for k in range(len(fwt))]},
+            "pretrain": {"per_skill": {"p": {"successes": [1, 0], "seeds": [7, 8]}}},
+            "stages": [{}, *stages]}
+
+
+def test_table_reads_the_kept_checkpoints_and_refuses_other_initial_states():
+    ppl = _run("ppl", 0, [[1, 1, 0, 1]], test=[[1, 0, 0, 1]])
+    lora = _run("lora", 0, [[0, 1, 0, 0]], test=[[0, 0, 0, 1]])
+    succ, seeds = episode_successes(ppl, "fwt")
+    assert succ.tolist() == [[1, 1, 0, 1]] and seeds == [[0, 1, 2, 3]]
+    table = difference_table([ppl, lora], n_boot=200)
+    assert "| ppl - lora | fwt | 1 | 4 | +0.500 |" in table
+    assert "| ppl - lora | fwt_test | 1 | 4 | +0.250 |" in table
+    other = copy.deepcopy(lora)
+    other["stages"][1]["checkpoints"][1]["seeds"] = [9, 9, 9, 9]
+    assert "| fwt |" not in difference_table([ppl, other], n_boot=200)
+    with pytest.raises(ValueError, match="unknown quantity"):
+        episode_successes(ppl, "bwt")
