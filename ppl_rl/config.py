@@ -553,6 +553,21 @@ def validate_config(cfg: Config) -> None:
                            "(the test episodes are other initial states than the checkpoint-choosing ones)")
 
 
+#: Settings added after runs were made with earlier versions of this package, each with the value
+#: that computes what the code before it computed. A run folder whose ``config.json`` lacks one
+#: resumes (and its pre-training can be shared) when the setting has that value
+#: (:func:`ppl_rl.rundir.config_diff`); any other value is a difference.
+ADDED_SETTINGS: dict[str, Any] = {
+    "eval.test_episodes": 0,  # no test episodes
+    "eval.test_seed": 200000,  # read only with test episodes
+    "eval.workers": 1,  # results do not depend on it
+    "policy.state": "privileged",
+    "prompt.placement": "pre_proj_raw",
+    "prompt.new_init": "random",
+    "train.lr_lifelong_backbone": 1e-4,  # read only by ppl_alg1, added with it
+}
+
+
 def lifelong_only_keys(cls: type = Config, prefix: str = "") -> tuple[str, ...]:
     """The dotted keys of the settings marked :data:`LIFELONG_ONLY`, in declaration order.
 

@@ -69,17 +69,28 @@ def flatten_config(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 _MISSING = "<missing>"
 
 
-def config_diff(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+def config_diff(old: Mapping[str, Any], new: Mapping[str, Any], added: Mapping[str, Any] | None = None) -> list[str]:
     """Lists the differences between two (nested) configurations as ``"key: old -> new"`` lines.
 
     Keys of nested dicts are joined with dots; a key present on one side only shows ``<missing>``
     on the other. Both sides are compared after a JSON round trip, so tuples equal lists.
+
+    Args:
+        old: the configuration a run was made with.
+        new: the configuration it is opened with.
+        added: settings added to the package after ``old`` could have been made, each with the
+            value that computes what the code before it computed (``{"eval.workers": 1}``). A key
+            missing from ``old`` is no difference when ``new`` has it at that value, or at ``None``
+            (the neutral default of an added setting).
     """
     a = flatten_config(json.loads(json.dumps(old, default=str)))
     b = flatten_config(json.loads(json.dumps(new, default=str)))
+    added = json.loads(json.dumps(dict(added or {}), default=str))
     lines = []
     for key in sorted(set(a) | set(b)):
         va, vb = a.get(key, _MISSING), b.get(key, _MISSING)
+        if va == _MISSING and (vb is None or (key in added and added[key] == vb)):
+            continue
         if va != vb:
             lines.append(f"{key}: {va!r} -> {vb!r}")
     return lines
@@ -111,6 +122,9 @@ class RunDir:
             (default). With ``resume=False`` an existing run raises ``FileExistsError`` unless
             ``overwrite=True``.
         overwrite: delete an existing run folder and start afresh. Never implied.
+        added_settings: settings added to the package after older runs were made, with the value
+            that computes what the earlier code did (:func:`config_diff`): such a run resumes
+            when its configuration lacks them and the new one has that value.
 
     Raises:
         ConfigMismatchError: the folder holds a run created with another configuration; the
@@ -131,6 +145,7 @@ class RunDir:
         config: Mapping[str, Any],
         resume: bool = True,
         overwrite: bool = False,
+        added_settings: Mapping[str, Any] | None = None,
     ) -> None:
         self.path = Path(path)
         self.config = json.loads(json.dumps(dict(config), default=str))
@@ -145,10 +160,9 @@ class RunDir:
                 )
             else:
                 old = json.loads(cfg_file.read_text())
-                # A setting added to the package after the run was made, at ``None`` (its neutral
-                # default: the behaviour of the code that made the run), is not a difference.
-                diff = [line for line in config_diff(old, self.config)
-                        if not line.endswith(f"{_MISSING!r} -> None")]
+                # A setting added to the package after the run was made, at ``None`` or at the
+                # value that reproduces the code that made the run, is not a difference.
+                diff = config_diff(old, self.config, added=added_settings)
                 if diff:
                     raise ConfigMismatchError(
                         f"Run folder {self.path} was created with a different configuration "

@@ -215,3 +215,26 @@ def test_two_crashed_saves_in_a_row_keep_old_checkpoint(tmp_path, monkeypatch):
     assert run.load_checkpoint("ckpt") == {"version": 1}
     run.save_checkpoint("ckpt", {"version": 4})
     assert run.load_checkpoint("ckpt") == {"version": 4}
+
+
+def test_a_run_made_before_a_setting_was_added_resumes_at_the_value_of_the_earlier_code(tmp_path):
+    from ppl_rl.config import ADDED_SETTINGS, load_config, to_dict
+    from ppl_rl.rundir import flatten_config
+
+    new = to_dict(load_config(["profile=smoke"]))
+    old = json.loads(json.dumps(new))
+    del old["eval"]["workers"], old["eval"]["test_episodes"]
+    RunDir(tmp_path / "run", old)
+    with pytest.raises(ConfigMismatchError, match="eval.workers"):  # without the list: a difference
+        RunDir(tmp_path / "run", {**new, "eval": {**new["eval"], "workers": 1, "test_episodes": 0}})
+    at_earlier = json.loads(json.dumps(new))
+    at_earlier["eval"].update(workers=1, test_episodes=0)
+    RunDir(tmp_path / "run", at_earlier, added_settings=ADDED_SETTINGS)  # what the earlier code computed: resumes
+    with pytest.raises(ConfigMismatchError, match=r"eval.test_episodes: '<missing>' -> 50"):
+        RunDir(tmp_path / "run", dict(at_earlier, eval={**at_earlier["eval"], "test_episodes": 50}),
+               added_settings=ADDED_SETTINGS)
+    with pytest.raises(ConfigMismatchError, match="eval.workers"):
+        RunDir(tmp_path / "run", dict(at_earlier, eval={**at_earlier["eval"], "workers": 2}),
+               added_settings=ADDED_SETTINGS)
+    # Every added setting is a setting.
+    assert set(ADDED_SETTINGS) <= set(flatten_config(new))

@@ -29,7 +29,7 @@ import torch
 
 from ppl_rl import distributed
 from ppl_rl.builders import demo_root, make_text_encoder
-from ppl_rl.config import Config, config_error, to_dict
+from ppl_rl.config import ADDED_SETTINGS, Config, config_error, to_dict
 from ppl_rl.lifelong import report
 from ppl_rl.lifelong.data import SkillData, run_skills
 from ppl_rl.lifelong.evaluator import StageEvaluator
@@ -74,9 +74,10 @@ class LifelongExperiment:
         self.skill_ids = {s: self.suite.skill(s).index for s in self.pretrain_skills + self.lifelong_skills}
         config = to_dict(cfg)
         # Rank 0 creates (or checks) the folder; the other ranks then open it to read checkpoints.
-        self.run = ctx.on_main(lambda: RunDir(self.path, config, resume=resume, overwrite=overwrite))
+        self.run = ctx.on_main(lambda: RunDir(self.path, config, resume=resume, overwrite=overwrite,
+                                              added_settings=ADDED_SETTINGS))
         if not ctx.is_main:
-            self.run = RunDir(self.path, config, resume=True)
+            self.run = RunDir(self.path, config, resume=True, added_settings=ADDED_SETTINGS)
         self.logger = make_logger(cfg.logger if ctx.is_main else "none", self.path, self.path.name, config,
                                   wandb_mode=cfg.wandb_mode)
         self.data = SkillData(cfg, demo_root(cfg, self.path), self.skill_ids,

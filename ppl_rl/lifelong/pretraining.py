@@ -12,7 +12,7 @@ import json
 import logging
 from pathlib import Path
 
-from ppl_rl.config import lifelong_only_keys
+from ppl_rl.config import ADDED_SETTINGS, lifelong_only_keys
 from ppl_rl.lifelong.strategies import STRATEGIES
 from ppl_rl.rundir import CONFIG_FILE, RunDir, config_diff, flatten_config
 
@@ -71,7 +71,7 @@ def copy_pretraining(source: Path, run: RunDir, config: dict) -> list[dict]:
     if not cfg_file.exists():
         raise FileNotFoundError(f"pretrain_from={source}: no run folder there (missing {cfg_file})")
     theirs = json.loads(cfg_file.read_text())
-    diff = config_diff(pretraining_settings(theirs), pretraining_settings(config))
+    diff = config_diff(pretraining_settings(theirs), pretraining_settings(config), added=ADDED_SETTINGS)
     if diff:
         raise ValueError(f"pretrain_from={source} pre-trains differently from this run "
                          "(key: theirs -> ours):\n  " + "\n  ".join(diff))
