@@ -568,6 +568,31 @@ ADDED_SETTINGS: dict[str, Any] = {
 }
 
 
+def load_run_config(run_dir) -> Config:
+    """The configuration a run folder was made with (its ``config.json``), validated.
+
+    Settings added to the package after the run was made (:data:`ADDED_SETTINGS`) take the value
+    that reproduces the code that made it.
+
+    Raises:
+        ConfigError: no ``config.json`` there, or it holds a setting this package does not know.
+    """
+    import json
+    from pathlib import Path
+
+    cfg_file = Path(run_dir) / "config.json"
+    if not cfg_file.exists():
+        raise config_error("run_dir", str(run_dir), "no run there (missing config.json)")
+    stored = json.loads(cfg_file.read_text())
+    for key, value in ADDED_SETTINGS.items():
+        node = stored
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node.setdefault(leaf, value)
+    return load_config([], **stored)
+
+
 def lifelong_only_keys(cls: type = Config, prefix: str = "") -> tuple[str, ...]:
     """The dotted keys of the settings marked :data:`LIFELONG_ONLY`, in declaration order.
 
