@@ -30,25 +30,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch
 from torchrl.envs import SerialEnv
 
-from ppl_rl import keys
 from ppl_rl.builders import make_policy_env, make_text_encoder
 from ppl_rl.config import load_config
 from ppl_rl.envs import make_env
 from ppl_rl.evaluation import evaluate_policy
-from ppl_rl.lifelong.strategies import make_strategy
+from ppl_rl.lifelong.strategies import initial_strategy
 
 
 def _policy(method: str, skill: str):
     cfg = load_config([f"method={method}", "text_encoder=tiny-clip"])
     torch.manual_seed(0)
     text = make_text_encoder(cfg)
-    s_dim, a_dim = 31, 4
-    ones = {"min": -torch.ones(s_dim), "max": torch.ones(s_dim), "mean": torch.zeros(s_dim), "std": torch.ones(s_dim)}
-    stats = {keys.STATE: ones, keys.ACTION: {k: v[:a_dim] for k, v in ones.items()}}
-    strategy = make_strategy(cfg, s_dim, a_dim, text.embed_dim, stats)
-    strategy.setup_pretrain()
-    strategy.register_skill(skill, 0)
-    strategy.modules.eval()
+    strategy = initial_strategy(cfg, text.embed_dim, {skill: 0}, state_dim=31, action_dim=4)
     mode = "scoped" if strategy.uses_prompts else "open"
     flow = getattr(strategy, "query", None) is not None and strategy.query.uses_flow
     return cfg, (lambda: strategy.eval_policy(text, skill, 0, mode=mode)), flow

@@ -37,26 +37,18 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch
 
-from ppl_rl import keys
 from ppl_rl.builders import make_policy_env, make_text_encoder
 from ppl_rl.config import load_config
 from ppl_rl.envs import get_suite
 from ppl_rl.evaluation import EvalWorkers, evaluate_policy, evaluate_policy_parallel, portable_policy
-from ppl_rl.lifelong.strategies import make_strategy
+from ppl_rl.lifelong.strategies import initial_strategy
 
 
 def _policy(skill: str, sid: int):
     cfg = load_config(["method=ppl", "text_encoder=tiny-clip"])
     torch.manual_seed(0)
     text = make_text_encoder(cfg)
-    s_dim, a_dim = 31, 4
-    ones = {"min": -torch.ones(s_dim), "max": torch.ones(s_dim), "mean": torch.zeros(s_dim),
-            "std": torch.ones(s_dim)}
-    stats = {keys.STATE: ones, keys.ACTION: {k: v[:a_dim] for k, v in ones.items()}}
-    strategy = make_strategy(cfg, s_dim, a_dim, text.embed_dim, stats)
-    strategy.setup_pretrain()
-    strategy.register_skill(skill, sid)
-    strategy.modules.eval()
+    strategy = initial_strategy(cfg, text.embed_dim, {skill: sid}, state_dim=31, action_dim=4)
     assert strategy.reads_flow(cfg), "the benchmark measures PPL's text-flow query"
     return cfg, (lambda: strategy.eval_policy(text, skill, sid, mode="scoped"))
 

@@ -13,14 +13,12 @@ import pytest
 import torch
 from demo_synth import write_skill
 
-from ppl_rl import keys
 from ppl_rl.config import load_config
 from ppl_rl.data.dataset import DemoDataset, MultiSkillDataset, make_replay_subset
-from ppl_rl.lifelong.strategies import STRATEGIES, make_strategy
+from ppl_rl.lifelong.strategies import STRATEGIES, make_strategy, unit_stats
 
 S, A, T = 20, 7, 32
-STATS = {keys.STATE: {"min": -torch.ones(S), "max": torch.ones(S), "mean": torch.zeros(S), "std": torch.ones(S)},
-         keys.ACTION: {"min": -torch.ones(A), "max": torch.ones(A), "mean": torch.zeros(A), "std": torch.ones(A)}}
+STATS = unit_stats(S, A)
 #: PPL expands its pool orthogonally to the components it has (it reads their values), which a
 #: tensor without data cannot give: its stages are placed on the CPU-only path of the
 #: pool's own test (``tests/modules/test_prompt_pool.py``), its pre-training structure here.

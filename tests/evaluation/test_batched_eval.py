@@ -5,11 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ppl_rl import keys
 from ppl_rl.builders import make_policy_env, make_text_encoder
 from ppl_rl.config import load_config
 from ppl_rl.evaluation import evaluate_policy
-from ppl_rl.lifelong.strategies import make_strategy
+from ppl_rl.lifelong.strategies import initial_strategy
 
 
 @pytest.fixture(scope="module")
@@ -17,13 +16,7 @@ def ppl_policy():
     cfg = load_config(["profile=smoke", "method=ppl"])
     torch.manual_seed(0)
     text = make_text_encoder(cfg)
-    s_dim, a_dim = 31, 4
-    ones = {"min": -torch.ones(s_dim), "max": torch.ones(s_dim), "mean": torch.zeros(s_dim), "std": torch.ones(s_dim)}
-    stats = {keys.STATE: ones, keys.ACTION: {k: v[:a_dim] for k, v in ones.items()}}
-    strategy = make_strategy(cfg, s_dim, a_dim, text.embed_dim, stats)
-    strategy.setup_pretrain()
-    strategy.register_skill("press_button", 0)
-    strategy.modules.eval()
+    strategy = initial_strategy(cfg, text.embed_dim, {"press_button": 0}, state_dim=31, action_dim=4)
     return cfg, lambda: strategy.eval_policy(text, "press_button", 0, mode="scoped")
 
 

@@ -26,7 +26,7 @@ from ppl_rl.evaluation import (
     split_episodes,
 )
 from ppl_rl.lifelong.evaluator import StageEvaluator
-from ppl_rl.lifelong.strategies import make_strategy
+from ppl_rl.lifelong.strategies import initial_strategy
 from ppl_rl.modules.text import FrozenTextTable, TextEmbedding
 
 SKILL = "press_button"
@@ -41,14 +41,7 @@ def ppl():
     cfg = load_config(["profile=smoke", "method=ppl"])
     torch.manual_seed(0)
     text = make_text_encoder(cfg)
-    s_dim, a_dim = 31, 4
-    ones = {"min": -torch.ones(s_dim), "max": torch.ones(s_dim), "mean": torch.zeros(s_dim),
-            "std": torch.ones(s_dim)}
-    stats = {keys.STATE: ones, keys.ACTION: {k: v[:a_dim] for k, v in ones.items()}}
-    strategy = make_strategy(cfg, s_dim, a_dim, text.embed_dim, stats)
-    strategy.setup_pretrain()
-    strategy.register_skill(SKILL, SID)
-    strategy.modules.eval()
+    strategy = initial_strategy(cfg, text.embed_dim, {SKILL: SID}, state_dim=31, action_dim=4)
     return SimpleNamespace(cfg=cfg, text=text, strategy=strategy,
                            policy=lambda: strategy.eval_policy(text, SKILL, SID, mode="scoped"))
 

@@ -21,7 +21,7 @@ from tensordict import TensorDict
 from ppl_rl import keys
 from ppl_rl.config import load_config
 from ppl_rl.envs import get_suite
-from ppl_rl.lifelong.strategies import make_strategy
+from ppl_rl.lifelong.strategies import make_strategy, unit_stats
 
 S_DIM, A_DIM, TEXT_DIM = 31, 4, 32
 #: Skills in the order they are learned: one pre-training skill, then two lifelong stages.
@@ -30,9 +30,7 @@ IDS = {s: get_suite("tabletop").skill(s).index for s in SKILLS}
 
 
 def _stats() -> dict:
-    ones = {"min": -torch.ones(S_DIM), "max": torch.ones(S_DIM), "mean": torch.zeros(S_DIM),
-            "std": torch.ones(S_DIM)}
-    return {keys.STATE: ones, keys.ACTION: {k: v[:A_DIM] for k, v in ones.items()}}
+    return unit_stats(S_DIM, A_DIM)
 
 
 def _strategy(method: str):
