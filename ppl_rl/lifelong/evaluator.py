@@ -112,19 +112,27 @@ class StageEvaluator:
         When a policy with the same fingerprint (every tensor it computes with, bit for bit, and
         the same arithmetic) was already evaluated on the same seeded episodes, its result is
         reused and the entry says so (``reused_from``): the evaluation would repeat it exactly.
+        The fingerprint names the tensors, not the code that computes with them, so an entry is
+        reused only when its action digest (the chunks predicted on fixed demo windows) is also
+        the one this code computes now: an entry made by another version of the package whose
+        arithmetic differs in the last bits (one adopted with a ``pretrain_from`` pre-training)
+        is evaluated again.
         """
         fp = self.strategy.fingerprint(skill, self.data.skill_ids[skill], mode)
         key = self._key(skill, fp, episodes, seed)
-        if key in self._cache:
-            entry = dict(self._cache[key])
+        digest = self.action_digest(skill, mode)
+        cached = self._cache.get(key)
+        if cached is not None and cached.get("action_digest") == digest:
+            entry = dict(cached)
             entry["reused_from"] = entry.get("reused_from", entry["tag"])
         else:
             entry = self.evaluate(skill, mode, episodes=episodes, tag=tag, seed=seed).to_dict()
             if seed is not None:
                 entry["eval_seed"] = seed
-        entry.update(skill=skill, mode=mode, tag=tag, fingerprint=fp,
-                     action_digest=self.action_digest(skill, mode))
-        self._cache.setdefault(key, entry)
+            cached = None
+        entry.update(skill=skill, mode=mode, tag=tag, fingerprint=fp, action_digest=digest)
+        if cached is None:
+            self._cache[key] = entry
         return entry
 
     # ------------------------------------------------------------------ the cache

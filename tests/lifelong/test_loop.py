@@ -134,6 +134,26 @@ def test_pretraining_copied_from_another_run(ppl_results, workdir):
         assert entry["reused_from"] == f"{workdir / 'ppl'}:pretrain"  # same method: same policy
 
 
+def test_an_adopted_evaluation_that_this_code_does_not_reproduce_is_made_again(ppl_results, workdir):
+    # The source's pre-training evaluation as another version of the package, whose arithmetic
+    # differs in the last bits, would have left it: same tensors (fingerprint), other action digests.
+    import shutil
+
+    source = workdir / "ppl_other_code"
+    shutil.copytree(workdir / "ppl", source)
+    state = json.loads((source / "state.json").read_text())
+    for entry in state["done"]["pretrain/eval"]["payload"].values():
+        entry["action_digest"] = "0" * 64
+    (source / "state.json").write_text(json.dumps(state))
+    cfg = load_config([*SMOKE, "method=ppl", f"pretrain_from={source}", f"run_dir={workdir / 'ppl_adopt'}"])
+    copied = _run(cfg, stop_after="pretrain")
+    for skill, entry in copied["pretrain"]["per_skill"].items():
+        original = ppl_results["pretrain"]["per_skill"][skill]
+        assert "reused_from" not in entry, skill  # evaluated again, not taken over
+        assert entry["action_digest"] == original["action_digest"]
+        assert entry["action_digests"] == original["action_digests"]
+
+
 @pytest.mark.parametrize(("override", "key"), [("seed=1", "seed"), ("method=ppl_text", "pretraining"),
                                                 ("train.pretrain_steps=41", "train.pretrain_steps")])
 def test_pretraining_of_another_kind_is_not_copied(ppl_results, workdir, override, key):
