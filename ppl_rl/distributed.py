@@ -208,13 +208,14 @@ def draw_diffusion_noise(batch, horizon: int, action_dim: int, num_train_timeste
                          ctx: DistContext):
     """Adds this rank's rows of the global batch's diffusion noise and timesteps to ``batch``.
 
-    They are drawn from torch's global generator (the same state on every rank) exactly as the
-    one-process loss draws them for ``global_batch`` rows (``randn`` then ``randint``), so rank r
-    trains on the rows of noise that a single process would give those windows.
+    They are drawn from torch's global generator (the same state on every rank) by the very draw
+    of the one-process loss (:func:`~ppl_rl.modules.actor.draw_training_noise`) for
+    ``global_batch`` rows, so rank r trains on the rows of noise a single process gives those windows.
     """
+    from ppl_rl.modules.actor import draw_training_noise
+
     rows = ctx.shard(global_batch)
-    noise = torch.randn(global_batch, horizon, action_dim)
-    t = torch.randint(0, num_train_timesteps, (global_batch,))
+    noise, t = draw_training_noise(global_batch, horizon, action_dim, num_train_timesteps)
     batch.set(keys.DIFFUSION_NOISE, noise[rows].to(batch.device or "cpu"))
     batch.set(keys.DIFFUSION_TIMESTEP, t[rows].to(batch.device or "cpu"))
     return batch

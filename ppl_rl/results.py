@@ -437,6 +437,15 @@ def write_results(path: str | os.PathLike, results: Mapping[str, Any], overwrite
     return atomic_write_json(path, results)
 
 
+def entries_when_learned(results: Mapping[str, Any]) -> dict[str, dict]:
+    """``{skill: entry}`` of every skill as evaluated when it was learned: its pre-training entry,
+    or the kept (best-segment) FWT checkpoint of its lifelong stage."""
+    learned = dict(results["pretrain"]["per_skill"])
+    for stage in results["stages"][1:]:
+        learned[stage["skills"][0]] = stage["checkpoints"][stage["best_segment"]]
+    return learned
+
+
 def load_results(path: str | os.PathLike, validate: bool = True) -> dict[str, Any]:
     """Reads a ``results.json``, validating it against the schema (needs jsonschema) by default."""
     path = Path(path)

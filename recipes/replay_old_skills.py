@@ -18,18 +18,10 @@ Prints a table and writes ``<run_dir>/replay_old_skills.json`` (refusing to repl
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import _common  # first: sets MUJOCO_GL before mujoco is imported
-
-
-def _when_learned(results: dict) -> dict[str, dict]:
-    learned = dict(results["pretrain"]["per_skill"])
-    for stage in results["stages"][1:]:
-        learned[stage["skills"][0]] = stage["checkpoints"][stage["best_segment"]]
-    return learned
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     from ppl_rl.config import config_error, load_run_config
     from ppl_rl.fileio import atomic_write_json
     from ppl_rl.lifelong.loop import LifelongExperiment
-    from ppl_rl.results import load_results
+    from ppl_rl.results import entries_when_learned, load_results
 
     argv = list(sys.argv[1:] if argv is None else argv)
     with user_errors():
@@ -62,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{path}: method {cfg.method!r} has no lifelong stage, hence no old skills")
     exp = LifelongExperiment(cfg, resume=True, progress=not args.get("quiet", False))
     strategy, learned = exp.restore()
-    then = _when_learned(results)
+    then = entries_when_learned(results)
     last = results["skills"]["lifelong"][-1]
     rows, acted_otherwise = [], []
     for mode in strategy.eval_modes():

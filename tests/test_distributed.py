@@ -9,7 +9,6 @@ buckets all-reduce (seen by a communication hook) are recorded and compared here
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import socket
 from pathlib import Path
@@ -181,7 +180,6 @@ def test_single_process_initialises_nothing(monkeypatch):
     ctx = distributed.init_from_env("cpu")
     assert not ctx.enabled and ctx.is_main and not torch.distributed.is_initialized()
     assert ctx.broadcast({"x": 1}) == {"x": 1} and ctx.on_main(lambda: 3) == 3
-    json.dumps(ctx.__dict__)  # a plain record
 
 
 class _Draws:

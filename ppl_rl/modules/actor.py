@@ -192,6 +192,15 @@ class DiffusionPolicyConfig:
         return asdict(self)
 
 
+def draw_training_noise(batch_size: int, horizon: int, action_dim: int, num_train_timesteps: int,
+                        device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
+    """The diffusion noise ``[B, horizon, A]`` and timesteps ``[B]`` of a training batch, drawn from
+    torch's global generator (``randn`` then ``randint``): the one draw of the loss, which
+    data-parallel training makes for the global batch and shards (:mod:`ppl_rl.distributed`)."""
+    noise = torch.randn(batch_size, horizon, action_dim, device=device)
+    return noise, torch.randint(0, num_train_timesteps, (batch_size,), device=device)
+
+
 def _given(batch: Mapping | TensorDictBase, key) -> Tensor | None:
     return batch.get(key, None) if isinstance(batch, TensorDictBase) else batch.get(key)
 
@@ -348,8 +357,7 @@ class DiffusionPolicy(nn.Module):
         if (noise is None) != (t is None):
             raise KeyError(f"give both {DIFFUSION_NOISE!r} and {DIFFUSION_TIMESTEP!r}, or neither")
         if noise is None:
-            noise = torch.randn_like(x0)
-            t = torch.randint(0, c.num_train_timesteps, (b,), device=x0.device)
+            noise, t = draw_training_noise(b, c.horizon, c.action_dim, c.num_train_timesteps, x0.device)
         elif noise.shape != x0.shape or t.shape != (b,):
             raise ValueError(f"{DIFFUSION_NOISE!r} must be {tuple(x0.shape)} and {DIFFUSION_TIMESTEP!r} ({b},), "
                              f"got {tuple(noise.shape)} and {tuple(t.shape)}")

@@ -164,6 +164,17 @@ def _build_tiny_clip(dim: int, seed: int, max_length: int) -> tuple[nn.Module, s
     return _ClipText(text_model, tokenizer, max_length), f"tiny-clip(dim={dim}, seed={seed})"
 
 
+def _write_embeddings(module, tensordict: TensorDictBase) -> TensorDictBase:
+    """``module.embed`` of the instruction(s) at ``module.in_keys[0]``, written to ``out_keys[0]``."""
+    in_key, out_key = module.in_keys[0], module.out_keys[0]
+    value = tensordict.get(in_key, None)
+    if value is None:
+        raise KeyError(f"{type(module).__name__}: {in_key!r} not found in {tensordict}")
+    texts, shape = _flatten_strings(value, in_key)
+    tensordict.set(out_key, module.embed(texts).reshape(*shape, module.embed_dim))
+    return tensordict
+
+
 class TextEmbedding(TensorDictModuleBase):
     """Frozen text encoder: ``INSTRUCTION`` -> ``TEXT_EMBEDDING`` float32 ``[..., Dt]``.
 
@@ -316,14 +327,7 @@ class TextEmbedding(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes ``TEXT_EMBEDDING`` ``[*shape, Dt]`` for the instruction(s) of ``tensordict``."""
-        in_key, out_key = self.in_keys[0], self.out_keys[0]
-        value = tensordict.get(in_key, None)
-        if value is None:
-            raise KeyError(f"TextEmbedding: {in_key!r} not found in {tensordict}")
-        texts, shape = _flatten_strings(value, in_key)
-        emb = self.embed(texts).reshape(*shape, self.embed_dim)
-        tensordict.set(out_key, emb)
-        return tensordict
+        return _write_embeddings(self, tensordict)
 
     def extra_repr(self) -> str:
         return f"encoder={self.encoder_name!r}, model={self.model_name!r}, dim={self.embed_dim}"
@@ -380,13 +384,7 @@ class FrozenTextTable(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes ``TEXT_EMBEDDING`` ``[*shape, Dt]`` for the instruction(s) of ``tensordict``."""
-        in_key, out_key = self.in_keys[0], self.out_keys[0]
-        value = tensordict.get(in_key, None)
-        if value is None:
-            raise KeyError(f"FrozenTextTable: {in_key!r} not found in {tensordict}")
-        texts, shape = _flatten_strings(value, in_key)
-        tensordict.set(out_key, self.embed(texts).reshape(*shape, self.embed_dim))
-        return tensordict
+        return _write_embeddings(self, tensordict)
 
     def extra_repr(self) -> str:
         return f"instructions={self.instructions}, dim={self.embed_dim}"

@@ -12,10 +12,11 @@ import json
 import subprocess
 
 from conftest import comparable, recipe, recipe_env
-from test_retention import _evaluate_afresh, _when_learned
+from test_retention import _evaluate_afresh
 
 from ppl_rl.config import load_config
 from ppl_rl.lifelong.loop import LifelongExperiment
+from ppl_rl.results import entries_when_learned
 
 SHORTER = ["train.pretrain_steps=200", "train.lifelong_steps=100"]
 
@@ -51,6 +52,6 @@ def test_two_process_run_writes_once_and_resumes_after_a_kill(fast):
     # The old skills of the 2-process run, re-run afresh (no cache) in this process, act as learned.
     exp = LifelongExperiment(load_config(_args(fast, full)), progress=False)
     strategy, _ = exp.restore()
-    for skill, then in _when_learned(uninterrupted).items():
+    for skill, then in entries_when_learned(uninterrupted).items():
         now = _evaluate_afresh(exp, strategy, skill, "open")
         assert (now["action_digests"], now["successes"]) == (then["action_digests"], then["successes"]), skill

@@ -19,17 +19,9 @@ from ppl_rl.builders import make_policy_env
 from ppl_rl.evaluation import evaluate_policy
 from ppl_rl.lifelong.loop import LifelongExperiment
 from ppl_rl.lifelong.strategies import strategy_class
+from ppl_rl.results import entries_when_learned
 
 pytestmark = pytest.mark.slow
-
-
-def _when_learned(results: dict) -> dict[str, dict]:
-    """``{skill: entry}`` of every skill as evaluated when it was learned: the pre-training entry,
-    or the kept (best-segment) FWT checkpoint of its stage."""
-    learned = dict(results["pretrain"]["per_skill"])
-    for stage in results["stages"][1:]:
-        learned[stage["skills"][0]] = stage["checkpoints"][stage["best_segment"]]
-    return learned
 
 
 def _evaluate_afresh(exp: LifelongExperiment, strategy, skill: str, mode: str) -> dict:
@@ -58,7 +50,7 @@ def _restored(fast, method: str):
 def test_old_skills_replay_exactly_after_the_last_stage(fast, method, mode):
     exp, strategy, results = _restored(fast, method)
     assert mode == strategy.learn_mode
-    learned = _when_learned(results)
+    learned = entries_when_learned(results)
     last = results["skills"]["lifelong"][-1]
     successes = []
     for skill, then in learned.items():
@@ -76,7 +68,7 @@ def test_ppl_open_mode_is_not_kept(fast):
     # In open mode an old skill's prompt sums every component, the later ones included: its
     # policy is another function, and nothing promises the same actions.
     exp, strategy, results = _restored(fast, "ppl")
-    learned = _when_learned(results)
+    learned = entries_when_learned(results)
     old = results["skills"]["pretrain"] + results["skills"]["lifelong"][:-1]
     for skill in old:
         assert strategy.fingerprint(skill, exp.skill_ids[skill], "open") != learned[skill]["fingerprint"], skill
