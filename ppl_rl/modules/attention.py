@@ -111,8 +111,11 @@ def _prefix_kv(attn: nn.Module, prompt: Tensor | None) -> tuple[Tensor, Tensor] 
         return _split_heads(prompt[:, :half], attn.n_heads), _split_heads(prompt[:, half:], attn.n_heads)
     if attn.prompt_norm is not None:
         prompt = attn.prompt_norm(prompt)
-    return (_split_heads(attn.k_proj(prompt[:, :half]), attn.n_heads),
-            _split_heads(attn.v_proj(prompt[:, half:]), attn.n_heads))
+    # Contiguous halves: for a strided input torch's matmul picks its kernel by whether the
+    # weight requires grad (even under no_grad), so a skill learned with a trainable backbone
+    # would act on other bits once a later stage froze it.
+    return (_split_heads(attn.k_proj(prompt[:, :half].contiguous()), attn.n_heads),
+            _split_heads(attn.v_proj(prompt[:, half:].contiguous()), attn.n_heads))
 
 
 def prepend_prefix(k: Tensor, v: Tensor, prefix_kv: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor, int]:

@@ -314,3 +314,31 @@ def test_modes_and_prompt_diagnostics(method):
     else:
         assert s.learn_mode == "open" and s.eval_modes() == ["open"]
         assert s.prompt_query_type is None and s.prompt_weights(batch) is None
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_freezing_parameters_does_not_change_what_the_policy_computes(method):
+    # A skill learned while the backbone trains is evaluated again after a later stage has frozen
+    # it: the same weights must give the same bits. torch's matmul takes another path (other
+    # rounding) for a non-contiguous input when the weight requires grad, even under no_grad;
+    # a prefix prompt's halves are such an input. The default width (128) with prompts of 8
+    # tokens takes the other path; the smoke width (64) does not.
+    cfg = load_config(["profile=smoke", f"method={method}", "policy.d_model=128"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    s.setup_pretrain()
+    s.register_skill("grasp_cube", 0)
+    batch = _batch(cfg, skill_id=0)
+
+    def chunks():
+        out = {}
+        for mode in s.eval_modes():
+            actor = s.eval_policy(torch.nn.Identity(), "grasp_cube", 0, mode=mode, seed=0).module[-1]
+            with torch.no_grad():
+                out[mode] = actor(batch.clone())[keys.ACTION_CHUNK]
+        return out
+
+    trainable = chunks()
+    s.modules.requires_grad_(False)
+    frozen = chunks()
+    for mode in trainable:
+        assert torch.equal(trainable[mode], frozen[mode]), mode
