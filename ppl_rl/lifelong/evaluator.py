@@ -112,11 +112,11 @@ class StageEvaluator:
         When a policy with the same fingerprint (every tensor it computes with, bit for bit, and
         the same arithmetic) was already evaluated on the same seeded episodes, its result is
         reused and the entry says so (``reused_from``): the evaluation would repeat it exactly.
-        The fingerprint names the tensors, not the code that computes with them, so an entry is
-        reused only when its action digest (the chunks predicted on fixed demo windows) is also
-        the one this code computes now: an entry made by another version of the package whose
-        arithmetic differs in the last bits (one adopted with a ``pretrain_from`` pre-training)
-        is evaluated again.
+        The fingerprint names the tensors, not the code path that computes with them, so an entry
+        is reused only when its action digest (the chunks predicted on fixed demo windows) is also
+        the one computed now: an entry whose arithmetic differed in the last bits (made by another
+        version of the package, as one adopted with a ``pretrain_from`` pre-training can be, or by
+        a kernel that torch chose differently) is evaluated again.
         """
         fp = self.strategy.fingerprint(skill, self.data.skill_ids[skill], mode)
         key = self._key(skill, fp, episodes, seed)
