@@ -105,6 +105,46 @@ def recipe(args: list[str], nproc: int = 1) -> list[str]:
     return [sys.executable, *script]
 
 
+def _descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the process ended meanwhile
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def _kill_tree(proc: subprocess.Popen) -> None:
+    """SIGKILLs ``proc`` and every process below it, and waits until they are gone. torchrun starts
+    each rank in a session of its own, so killing the launcher's process group would leave the
+    ranks running (and writing the run folder while the test resumes it)."""
+    pids = [proc.pid, *_descendants(proc.pid)]
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.wait(timeout=60)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and any(Path(f"/proc/{pid}").exists() and
+                                              "Z" not in _state(pid) for pid in pids[1:]):
+        time.sleep(0.05)
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "Z"
+
+
 def run_until_killed(args: list[str], run_dir: Path, after: str, timeout: float = 600, nproc: int = 1) -> dict:
     """Runs the recipe with ``args`` as a subprocess and kills it (SIGKILL) as soon as the journal
     step ``after`` is done; returns the journal as the kill left it. ``nproc > 1``: a torchrun
@@ -126,12 +166,10 @@ def run_until_killed(args: list[str], run_dir: Path, after: str, timeout: float 
             log.flush()
             err = (run_dir.parent / f"{run_dir.name}.stderr").read_text(errors="replace")[-3000:]
             raise AssertionError(f"the run ended (rc {proc.returncode}) before {after} could be killed:\n{err}")
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=60)
+        _kill_tree(proc)
     finally:
         if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=60)
+            _kill_tree(proc)
         log.close()
     done = journal(run_dir)
     assert after in done, f"killed before {after}"
