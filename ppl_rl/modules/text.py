@@ -287,7 +287,10 @@ class TextEmbedding(TensorDictModuleBase):
 
     @torch.no_grad()
     def embed(self, texts: Sequence[str]) -> torch.Tensor:
-        """Embeddings of ``texts`` as float32 ``[N, Dt]`` (cached per string)."""
+        """Embeddings of ``texts`` as float32 ``[N, Dt]`` (cached per string).
+
+        A string's embedding is the same bits whichever strings it is asked with.
+        """
         if isinstance(texts, str):
             raise TypeError("TextEmbedding.embed expects a list of strings; wrap a single one in a list")
         texts = list(texts)
@@ -297,10 +300,12 @@ class TextEmbedding(TensorDictModuleBase):
         missing = list(dict.fromkeys(t for t in texts if t not in self._cache))
         self.cache_hits += len(texts) - len(missing)
         self.cache_misses += len(missing)
-        if missing:
-            out = self.encoder(missing).float().cpu()
-            for t, e in zip(missing, out):
-                self._cache[t] = e.clone()
+        # One string per encoder call: a batch is padded to its longest string, and the padded
+        # forward differs from the unpadded one by about 1e-7 (MiniLM, CLIP), so encoding new
+        # strings together would make an embedding depend on what it was first asked with.
+        # Instructions are few and cached, so the calls cost nothing that matters.
+        for t in missing:
+            self._cache[t] = self.encoder([t]).float().cpu()[0].clone()
         if not texts:
             return torch.zeros(0, self.embed_dim, device=self.device)
         return torch.stack([self._cache[t] for t in texts]).to(self.device)

@@ -23,11 +23,21 @@ def test_tiny_clip_embeds_and_is_seeded(tiny):
     assert emb.shape == (3, 16) and emb.dtype == torch.float32
     assert torch.equal(emb[0], emb[2]) and not torch.allclose(emb[0], emb[1])
     again = TextEmbedding("tiny-clip", tiny_dim=16).embed(["grasp the cube"])
-    assert torch.allclose(again[0], emb[0], atol=1e-5)  # same weights; batch padding aside
+    assert torch.equal(again[0], emb[0])  # same weights, same bits
     other_seed = TextEmbedding("tiny-clip", tiny_dim=16, seed=1).embed(["grasp the cube"])
     assert not torch.allclose(other_seed[0], emb[0])
     assert tiny.describe() == {"encoder": "tiny-clip", "model": "tiny-clip(dim=16, seed=0)", "dim": 16}
     assert tiny.embed_dim == 16
+
+
+def test_an_embedding_does_not_depend_on_the_strings_it_is_asked_with():
+    # Strings of different lengths: a padded batch would change the short one's bits.
+    short, long = "push", "put the mug in the drawer and close the drawer slowly"
+    together = TextEmbedding("tiny-clip", tiny_dim=16).embed([long, short])
+    alone = TextEmbedding("tiny-clip", tiny_dim=16).embed([short])
+    assert torch.equal(together[1], alone[0])
+    table = TextEmbedding("tiny-clip", tiny_dim=16).frozen_table([long, short])
+    assert torch.equal(table.embed([short])[0], alone[0])
 
 
 def test_tiny_tokenizer_is_not_the_empty_one():
