@@ -103,10 +103,11 @@ def cost_table(runs: Sequence[Mapping[str, Any]]) -> str:
 QUANTITIES = ("fwt", "fwt_test", "pretrain")
 #: Comparisons of the report, ``(row, against, quantities)``, made where both rows ran: the
 #: paper's goals (PPL against LoRA and sequential on new skills; PPL >= MoE >= DiT in
-#: pre-training; the text-flow query against the text-only one).
+#: pre-training; the text-flow query against the text-only one; pre-trained prompts against none).
 _LIFELONG = ("fwt", "fwt_test")
 COMPARISONS = (("ppl", "lora", _LIFELONG), ("ppl", "sequential", _LIFELONG), ("ppl", "er", _LIFELONG),
                ("lora", "sequential", _LIFELONG), ("ppl", "ppl_text", (*_LIFELONG, "pretrain")),
+               ("ppl", "ppl_no_pretrain_prompts", (*_LIFELONG, "pretrain")),
                ("ppl", "moe", ("pretrain",)), ("moe", "multitask", ("pretrain",)), ("ppl", "multitask", ("pretrain",)))
 
 
