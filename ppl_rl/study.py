@@ -202,8 +202,76 @@ def difference_table(runs: Sequence[Mapping[str, Any]], comparisons: Sequence[tu
     return "\n".join(lines) if len(lines) > 2 else ""
 
 
-def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, command: str = "") -> Path:
-    """Writes ``<out>/RESULTS.md`` and the study figures; returns the markdown path."""
+LIGHTING_NAMES = {"warm": "L1 warm", "warm->cold": "L2 warm->cold", "warm->cold->dark": "L3 warm->cold->dark",
+                  "cold": "static cold", "dark": "static dark"}
+
+
+def _lighting_successes(result: Mapping[str, Any], lighting: str) -> tuple[np.ndarray, list[list[int]]]:
+    """Per-episode successes ``[skills, episodes]`` of one lighting file at one lighting."""
+    by_skill = result["results"][next(iter(result["results"]))][lighting]
+    skills = sorted(by_skill)
+    return (np.array([by_skill[k]["successes"] for k in skills], dtype=np.float64),
+            [list(by_skill[k]["seeds"]) for k in skills])
+
+
+def lighting_table(rows: Mapping[str, Sequence[Mapping[str, Any]]], reference: str = "warm",
+                   n_boot: int = 10000) -> str:
+    """Success under each lighting, and each lighting's difference from ``reference``.
+
+    Args:
+        rows: ``{row label: [lighting file, one per training seed]}``, each file as
+            ``recipes/eval_lighting.py`` writes it (its first prompt mode is read).
+        reference: the lighting the others are compared with (the training light).
+        n_boot: bootstrap draws (:func:`paired_bootstrap`, paired over the episodes' initial
+            states, which are the same under every lighting).
+
+    Returns:
+        Two markdown tables (mean ± spread over seeds of the mean over skills; differences with
+        95% intervals), or ``""`` when ``rows`` is empty.
+
+    Raises:
+        ValueError: the files of a row do not hold the same lightings, or lack ``reference``.
+    """
+    if not rows:
+        return ""
+    lights = None
+    for label, files in rows.items():
+        for f in files:
+            if lights is None:
+                lights = list(f["lightings"])
+            if list(f["lightings"]) != lights:
+                raise ValueError(f"lighting table: row {label!r} has lightings {f['lightings']}, others {lights}")
+    if reference not in lights:
+        raise ValueError(f"lighting table: reference lighting {reference!r} is not among {lights}")
+    others = [li for li in lights if li != reference]
+    head = "| policy | seeds | " + " | ".join(LIGHTING_NAMES.get(li, li) for li in lights) + " |"
+    means = [head, "|---|---:|" + "---:|" * len(lights)]
+    diffs = ["| policy | seeds | episodes per skill | " + " | ".join(
+        f"{LIGHTING_NAMES.get(li, li)} - {LIGHTING_NAMES.get(reference, reference)}" for li in others) + " |",
+        "|---|---:|---:|" + "---:|" * len(others)]
+    for label, files in rows.items():
+        per_light = {li: [_lighting_successes(f, li) for f in files] for li in lights}
+        means.append(f"| {label} | {len(files)} | " + " | ".join(
+            _fmt([float(x.mean()) for x, _ in per_light[li]]) for li in lights) + " |")
+        cells = []
+        for li in others:
+            if any(a[1] != b[1] for a, b in zip(per_light[li], per_light[reference])):
+                raise ValueError(f"lighting table: row {label!r}, {li!r} and {reference!r} start from other "
+                                 "initial states")
+            res = paired_bootstrap([x for x, _ in per_light[li]], [x for x, _ in per_light[reference]], n_boot=n_boot)
+            cells.append(f"{res['diff']:+.3f} [{res['low']:+.3f}, {res['high']:+.3f}]")
+        n_eps = per_light[reference][0][0].shape[1]
+        diffs.append(f"| {label} | {len(files)} | {n_eps} | " + " | ".join(cells) + " |")
+    return "\n".join(means) + "\n\n" + "\n".join(diffs)
+
+
+def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, command: str = "",
+                       lighting: Mapping[str, Sequence[Mapping[str, Any]]] | None = None) -> Path:
+    """Writes ``<out>/RESULTS.md`` and the study figures; returns the markdown path.
+
+    ``lighting`` (``{row label: [lighting file per seed]}``) adds the lighting tables
+    (:func:`lighting_table`).
+    """
     from ppl_rl import plotting
     from ppl_rl.fileio import atomic_write_text
 
@@ -234,6 +302,10 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
                   "FWT, biased upwards); `fwt_test`: the same checkpoints on separate test episodes; "
                   "`pretrain`: the pre-trained policy on the pre-training skills. Means over skills, "
                   "episodes and seeds.", "", diffs]
+    if lighting:
+        parts += ["", "## Lighting (one policy per row and seed, mean over its skills)", "",
+                  "Differences: paired bootstrap over seeds and episodes (the same initial states under every "
+                  "lighting).", "", lighting_table(lighting)]
     parts += ["", "## Cost", "", cost_table(runs)]
     if lifelong:
         bars = plotting.plot_study_bars(transfer_rows(lifelong), out / "transfer_bars.png")

@@ -9,26 +9,41 @@ Each positional argument is a run folder holding ``results.json``, optionally pr
 ``<row label>=`` (runs of one method under different settings get separate rows; runs that share
 a label are aggregated over seeds). Writes ``<out>/RESULTS.md`` and the figures, as
 ``recipes/study.py`` does at the end of a study.
+
+``lighting=<file name>`` (for example ``lighting=lighting_pretrain.json``) adds the lighting tables
+of every run folder that holds a file of that name (written by ``recipes/eval_lighting.py``),
+one row per row label, aggregated over seeds::
+
+    python recipes/study_report.py out=runs/report lighting=lighting_pretrain.json \
+        runs/study/ppl_seed1 runs/study/ppl_seed2 runs/study/ppl_text_seed1 runs/study/ppl_text_seed2
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
 
-def parse(argv: list[str]) -> tuple[Path, list[tuple[str | None, Path]]]:
+def parse(argv: list[str]) -> tuple[Path, list[tuple[str | None, Path]], str | None]:
     out = Path("runs/report")
+    lighting = None
     folders: list[tuple[str | None, Path]] = []
     for arg in argv:
         if arg.startswith("out="):
             out = Path(arg[4:])
             continue
+        if arg.startswith("lighting="):
+            lighting = arg[len("lighting="):]
+            if not lighting or "/" in lighting:
+                raise SystemExit(f"error: lighting={lighting!r}: expected a file name inside each run folder, "
+                                 "such as lighting_pretrain.json")
+            continue
         label, sep, path = arg.rpartition("=")
         folders.append((label if sep else None, Path(path)))
     if not folders:
-        raise SystemExit("usage: study_report.py [out=DIR] [LABEL=]RUN_DIR ...")
-    return out, folders
+        raise SystemExit("usage: study_report.py [out=DIR] [lighting=FILE] [LABEL=]RUN_DIR ...")
+    return out, folders, lighting
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -36,8 +51,9 @@ def main(argv: list[str] | None = None) -> Path:
     from ppl_rl.study import write_study_report
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    out, folders = parse(argv)
+    out, folders, lighting_file = parse(argv)
     runs = []
+    lighting: dict[str, list[dict]] = {}
     for label, folder in folders:
         path = folder / "results.json"
         if not path.exists():
@@ -46,7 +62,12 @@ def main(argv: list[str] | None = None) -> Path:
         if label:
             r["label"] = label
         runs.append(r)
-    report = write_study_report(runs, out, command="python recipes/study_report.py " + " ".join(argv))
+        if lighting_file and (folder / lighting_file).exists():
+            lighting.setdefault(label or r["method"], []).append(json.loads((folder / lighting_file).read_text()))
+    if lighting_file and not lighting:
+        raise SystemExit(f"error: lighting={lighting_file}: no run folder given holds that file")
+    report = write_study_report(runs, out, command="python recipes/study_report.py " + " ".join(argv),
+                                lighting=lighting)
     print(report.read_text())
     return report
 

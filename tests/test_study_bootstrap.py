@@ -65,3 +65,40 @@ def test_table_reads_the_kept_checkpoints_and_refuses_other_initial_states():
     assert "| fwt |" not in difference_table([ppl, other], n_boot=200)
     with pytest.raises(ValueError, match="unknown quantity"):
         episode_successes(ppl, "bwt")
+
+
+def _lighting_file(successes: dict[str, dict[str, list[int]]]) -> dict:
+    """A lighting file as ``recipes/eval_lighting.py`` writes it: ``{lighting: {skill: successes}}``."""
+    lights = list(successes)
+    return {"method": "ppl", "lightings": lights, "upto_stage": 0, "episodes": 4,
+            "results": {"scoped": {li: {sk: {"successes": s, "success_rate": sum(s) / len(s), "seeds": list(range(len(s)))}
+                                        for sk, s in by_skill.items()} for li, by_skill in successes.items()}}}
+
+
+def test_lighting_table_gives_means_and_differences_from_the_training_light():
+    from ppl_rl.study import lighting_table
+
+    flat = _lighting_file({"warm": {"a": [1, 0, 1, 1], "b": [0, 0, 1, 0]}, "dark": {"a": [1, 0, 1, 1], "b": [0, 0, 1, 0]}})
+    hurt = _lighting_file({"warm": {"a": [1, 1, 1, 1], "b": [1, 1, 1, 1]}, "dark": {"a": [0, 0, 0, 0], "b": [0, 0, 0, 0]}})
+    table = lighting_table({"state policy": [flat, flat], "flow policy": [hurt]}, n_boot=200)
+    lines = table.splitlines()
+    assert lines[0] == "| policy | seeds | L1 warm | static dark |"
+    assert lines[2] == "| state policy | 2 | 0.50 ± 0.00 | 0.50 ± 0.00 |"
+    assert lines[3] == "| flow policy | 1 | 1.00 | 0.00 |"
+    assert "| state policy | 2 | 4 | +0.000 [+0.000, +0.000] |" in lines
+    assert "| flow policy | 1 | 4 | -1.000 [-1.000, -1.000] |" in lines
+
+
+def test_lighting_table_refuses_files_of_other_lightings_or_initial_states():
+    from ppl_rl.study import lighting_table
+
+    warm_dark = _lighting_file({"warm": {"a": [1, 0]}, "dark": {"a": [1, 1]}})
+    warm_cold = _lighting_file({"warm": {"a": [1, 0]}, "cold": {"a": [1, 1]}})
+    with pytest.raises(ValueError, match="row 'p' has lightings"):
+        lighting_table({"p": [warm_dark, warm_cold]}, n_boot=10)
+    with pytest.raises(ValueError, match="reference lighting 'warm->cold'"):
+        lighting_table({"p": [warm_dark]}, reference="warm->cold", n_boot=10)
+    moved = copy.deepcopy(warm_dark)
+    moved["results"]["scoped"]["dark"]["a"]["seeds"] = [5, 6]
+    with pytest.raises(ValueError, match="other initial states"):
+        lighting_table({"p": [moved]}, n_boot=10)

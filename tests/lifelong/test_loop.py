@@ -282,6 +282,17 @@ def test_lighting_evaluation_of_a_finished_run(ppl_results, workdir):
     with pytest.raises(SystemExit, match="not learned"):
         eval_lighting.main([*args[:-3], "lightings=[dark]", "episodes=1", "upto_stage=0",
                             f"skills=[{ppl_results['skills']['lifelong'][0]}]", "out=x.json", "quiet=true"])
+    # The study report's lighting tables read such files: means, and differences from the warm light.
+    eval_lighting.main([*args[:-3], "lightings=[warm,dark]", "episodes=1", "upto_stage=0", f"skills=[{skill}]",
+                        "modes=[scoped]", "out=lighting_pair.json", "quiet=true"])
+    import study_report
+
+    text = study_report.main([f"out={workdir / 'report_light'}", "lighting=lighting_pair.json",
+                              str(workdir / "ppl")]).read_text()
+    assert "| policy | seeds | L1 warm | static dark |" in text
+    assert "| ppl | 1 | 1 | " in text  # one seed, one episode per skill
+    with pytest.raises(SystemExit, match="no run folder given holds that file"):
+        study_report.main([f"out={workdir / 'report_light2'}", "lighting=nothing.json", str(workdir / "ppl")])
 
 
 def test_study_report_from_finished_folders(ppl_results, workdir):
