@@ -303,7 +303,7 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
                   "`pretrain`: the pre-trained policy on the pre-training skills. Means over skills, "
                   "episodes and seeds.", "", diffs]
     if lighting:
-        parts += ["", "## Lighting (one policy per row and seed, mean over its skills)", "",
+        parts += ["", "## Lighting (success rate, mean over the skills evaluated; one lighting file per run)", "",
                   "Differences: paired bootstrap over seeds and episodes (the same initial states under every "
                   "lighting).", "", lighting_table(lighting)]
     parts += ["", "## Cost", "", cost_table(runs)]
