@@ -230,7 +230,8 @@ def lighting_table(rows: Mapping[str, Sequence[Mapping[str, Any]]], reference: s
         95% intervals), or ``""`` when ``rows`` is empty.
 
     Raises:
-        ValueError: the files of a row do not hold the same lightings, or lack ``reference``.
+        ValueError: the files of a row do not hold the same lightings, skills and episode
+            counts, or lack ``reference``.
     """
     if not rows:
         return ""
@@ -251,6 +252,10 @@ def lighting_table(rows: Mapping[str, Sequence[Mapping[str, Any]]], reference: s
         "|---|---:|---:|" + "---:|" * len(others)]
     for label, files in rows.items():
         per_light = {li: [_lighting_successes(f, li) for f in files] for li in lights}
+        shapes = {x.shape for li in lights for x, _ in per_light[li]}
+        if len(shapes) != 1:
+            raise ValueError(f"lighting table: row {label!r} mixes files of other skills or episode counts "
+                             f"(successes [skills, episodes]: {sorted(shapes)})")
         means.append(f"| {label} | {len(files)} | " + " | ".join(
             _fmt([float(x.mean()) for x, _ in per_light[li]]) for li in lights) + " |")
         cells = []

@@ -102,3 +102,6 @@ def test_lighting_table_refuses_files_of_other_lightings_or_initial_states():
     moved["results"]["scoped"]["dark"]["a"]["seeds"] = [5, 6]
     with pytest.raises(ValueError, match="other initial states"):
         lighting_table({"p": [moved]}, n_boot=10)
+    longer = _lighting_file({"warm": {"a": [1, 0, 1]}, "dark": {"a": [1, 1, 0]}})
+    with pytest.raises(ValueError, match="mixes files of other skills or episode counts"):
+        lighting_table({"p": [warm_dark, longer]}, n_boot=10)
