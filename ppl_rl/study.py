@@ -176,13 +176,36 @@ def paired_bootstrap(a: Sequence[np.ndarray], b: Sequence[np.ndarray], n_boot: i
             "seeds": n_seeds, "episodes": n_eps}
 
 
-def difference_table(runs: Sequence[Mapping[str, Any]], comparisons: Sequence[tuple] = COMPARISONS,
+def variant_comparisons(runs: Sequence[Mapping[str, Any]]) -> list[tuple]:
+    """``(method, variant label, quantities)`` for each labelled row of one method whose plain row ran too.
+
+    A variant (``"ppl (m_pre=5)"``: runs of ``ppl`` under other settings, labelled by the caller) is
+    compared with its method's default row as the ablations are: default minus variant, on every
+    quantity both have episodes of.
+    """
+    groups = _group(runs)
+    out = []
+    for label, rs in groups.items():
+        methods = {r["method"] for r in rs}
+        if label in methods or len(methods) != 1:
+            continue
+        method = methods.pop()
+        if method in groups:
+            out.append((method, label, (*_LIFELONG, "pretrain")))
+    return out
+
+
+def difference_table(runs: Sequence[Mapping[str, Any]], comparisons: Sequence[tuple] | None = None,
                      n_boot: int = 10000) -> str:
     """Differences between rows (method or label) with paired bootstrap intervals.
 
-    Only training seeds both rows have are compared, and only where their episodes start from the
-    same initial states (checked through the stored episode seeds).
+    ``comparisons``: ``(row, other, quantities)`` triples; by default :data:`COMPARISONS` and then
+    each labelled variant against its method's row (:func:`variant_comparisons`). Only training seeds
+    both rows have are compared, and only where their episodes start from the same initial states
+    (checked through the stored episode seeds).
     """
+    if comparisons is None:
+        comparisons = [*COMPARISONS, *variant_comparisons(runs)]
     groups = _group(runs)
     lines = ["| comparison | quantity | seeds | episodes per skill | difference | 95% interval | P(difference > 0) |",
              "|---|---|---:|---:|---:|---:|---:|"]

@@ -7,7 +7,8 @@ Usage::
 
 Each positional argument is a run folder holding ``results.json``, optionally prefixed with
 ``<row label>=`` (runs of one method under different settings get separate rows; runs that share
-a label are aggregated over seeds). Writes ``<out>/RESULTS.md`` and the figures, as
+a label are aggregated over seeds). A labelled row of one method is compared with that method's
+plain row in the differences table (default minus variant, paired bootstrap). Writes ``<out>/RESULTS.md`` and the figures, as
 ``recipes/study.py`` does at the end of a study.
 
 ``lighting=<file name>`` (for example ``lighting=lighting_pretrain.json``) adds the lighting tables

@@ -67,6 +67,21 @@ def test_table_reads_the_kept_checkpoints_and_refuses_other_initial_states():
         episode_successes(ppl, "bwt")
 
 
+def test_a_labelled_variant_is_compared_with_its_method_row():
+    from ppl_rl.study import variant_comparisons
+
+    ppl = _run("ppl", 0, [[1, 1, 0, 1]], test=[[1, 0, 0, 1]])
+    small = {**_run("ppl", 0, [[0, 1, 0, 0]], test=[[1, 0, 0, 0]]), "label": "ppl (m_pre=5)"}
+    odd = {**_run("lora", 0, [[0, 0, 0, 0]]), "label": "lora (rank 2)"}  # its method has no plain row
+    assert [c[:2] for c in variant_comparisons([ppl, small, odd])] == [("ppl", "ppl (m_pre=5)")]
+    table = difference_table([ppl, small, odd], n_boot=200)
+    assert "| ppl - ppl (m_pre=5) | fwt | 1 | 4 | +0.500 |" in table
+    assert "| ppl - ppl (m_pre=5) | fwt_test | 1 | 4 | +0.250 |" in table
+    assert "| ppl - ppl (m_pre=5) | pretrain | 1 | 2 | +0.000 |" in table
+    assert "lora (rank 2)" not in table
+    assert difference_table([ppl, small], comparisons=[], n_boot=200) == ""
+
+
 def _lighting_file(successes: dict[str, dict[str, list[int]]]) -> dict:
     """A lighting file as ``recipes/eval_lighting.py`` writes it: ``{lighting: {skill: successes}}``."""
     lights = list(successes)
