@@ -338,13 +338,22 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
     if lifelong:
         bars = plotting.plot_study_bars(transfer_rows(lifelong), out / "transfer_bars.png")
         parts += ["", f"![FWT and BWT per method]({bars.name})"]
-    weights = {}
-    for method in ("ppl", "ppl_text"):
-        for r in runs:
-            folder = Path(r["config"].get("run_dir") or out / f"{method}_seed{r['config']['seed']}")
-            if r["method"] == method and (folder / "prompt_weights.json").exists():
-                weights[method] = json.loads((folder / "prompt_weights.json").read_text())
-                break
+    # One seed for both queries: the first that has both weight files, else the first that has one.
+    # A method's plain rows come first; its labelled variants stand in only where it has none.
+    by_seed: dict[str, dict[int, Path]] = {"ppl": {}, "ppl_text": {}}
+    plain = {r["method"] for r in runs if not r.get("label")}
+    for r in runs:
+        if r["method"] not in by_seed or (r.get("label") and r["method"] in plain):
+            continue
+        seed = r["config"]["seed"]
+        folders = [Path(r["config"]["run_dir"])] if r["config"].get("run_dir") else []
+        folders.append(out / f"{r['method']}_seed{seed}")  # a run read from the report's own folder
+        found = next((f / "prompt_weights.json" for f in folders if (f / "prompt_weights.json").exists()), None)
+        if found is not None:
+            by_seed[r["method"]].setdefault(seed, found)
+    common = sorted(set(by_seed["ppl"]) & set(by_seed["ppl_text"]))
+    weights = {m: json.loads(files[common[0] if common else min(files)].read_text())
+               for m, files in by_seed.items() if files}
     if weights:
         fig = plotting.plot_prompt_weights(weights.get("ppl", weights.get("ppl_text")),
                                            weights.get("ppl_text") if "ppl" in weights else None,
