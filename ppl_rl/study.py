@@ -293,6 +293,28 @@ def lighting_table(rows: Mapping[str, Sequence[Mapping[str, Any]]], reference: s
     return "\n".join(means) + "\n\n" + "\n".join(diffs)
 
 
+def prompt_weight_files(runs: Sequence[Mapping[str, Any]], out: str | Path) -> dict[str, Path]:
+    """``{"ppl": file, "ppl_text": file}``: the ``prompt_weights.json`` the study figure shows.
+
+    Both queries come from one seed (the first that has both files, else the first that has one).
+    A method's plain rows come first; its labelled variants stand in only where it has none. A
+    run's file is looked for in its ``run_dir`` and in ``<out>/<method>_seed<seed>``.
+    """
+    by_seed: dict[str, dict[int, Path]] = {"ppl": {}, "ppl_text": {}}
+    plain = {r["method"] for r in runs if not r.get("label")}
+    for r in runs:
+        if r["method"] not in by_seed or (r.get("label") and r["method"] in plain):
+            continue
+        seed = r["config"]["seed"]
+        folders = [Path(r["config"]["run_dir"])] if r["config"].get("run_dir") else []
+        folders.append(Path(out) / f"{r['method']}_seed{seed}")  # a run read from the report's own folder
+        found = next((f / "prompt_weights.json" for f in folders if (f / "prompt_weights.json").exists()), None)
+        if found is not None:
+            by_seed[r["method"]].setdefault(seed, found)
+    common = sorted(set(by_seed["ppl"]) & set(by_seed["ppl_text"]))
+    return {m: files[common[0] if common else min(files)] for m, files in by_seed.items() if files}
+
+
 def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, command: str = "",
                        lighting: Mapping[str, Sequence[Mapping[str, Any]]] | None = None) -> Path:
     """Writes ``<out>/RESULTS.md`` and the study figures; returns the markdown path.
@@ -338,22 +360,7 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
     if lifelong:
         bars = plotting.plot_study_bars(transfer_rows(lifelong), out / "transfer_bars.png")
         parts += ["", f"![FWT and BWT per method]({bars.name})"]
-    # One seed for both queries: the first that has both weight files, else the first that has one.
-    # A method's plain rows come first; its labelled variants stand in only where it has none.
-    by_seed: dict[str, dict[int, Path]] = {"ppl": {}, "ppl_text": {}}
-    plain = {r["method"] for r in runs if not r.get("label")}
-    for r in runs:
-        if r["method"] not in by_seed or (r.get("label") and r["method"] in plain):
-            continue
-        seed = r["config"]["seed"]
-        folders = [Path(r["config"]["run_dir"])] if r["config"].get("run_dir") else []
-        folders.append(out / f"{r['method']}_seed{seed}")  # a run read from the report's own folder
-        found = next((f / "prompt_weights.json" for f in folders if (f / "prompt_weights.json").exists()), None)
-        if found is not None:
-            by_seed[r["method"]].setdefault(seed, found)
-    common = sorted(set(by_seed["ppl"]) & set(by_seed["ppl_text"]))
-    weights = {m: json.loads(files[common[0] if common else min(files)].read_text())
-               for m, files in by_seed.items() if files}
+    weights = {m: json.loads(f.read_text()) for m, f in prompt_weight_files(runs, out).items()}
     if weights:
         fig = plotting.plot_prompt_weights(weights.get("ppl", weights.get("ppl_text")),
                                            weights.get("ppl_text") if "ppl" in weights else None,

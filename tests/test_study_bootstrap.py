@@ -82,6 +82,25 @@ def test_a_labelled_variant_is_compared_with_its_method_row():
     assert difference_table([ppl, small], comparisons=[], n_boot=200) == ""
 
 
+def test_the_prompt_weight_figure_pairs_both_queries_at_one_seed(tmp_path):
+    from ppl_rl.study import prompt_weight_files
+
+    def run(method, seed, label=None, has_file=True):
+        folder = tmp_path / f"{label or method}_{seed}"
+        folder.mkdir()
+        if has_file:
+            (folder / "prompt_weights.json").write_text("{}")
+        return {"method": method, "config": {"seed": seed, "run_dir": str(folder)}, **({"label": label} if label else {})}
+
+    runs = [run("ppl", 0), run("ppl", 1), run("ppl_text", 1), run("ppl", 2, label="ppl (m_pre=5)")]
+    files = prompt_weight_files(runs, tmp_path / "report")
+    assert files == {"ppl": tmp_path / "ppl_1" / "prompt_weights.json",
+                     "ppl_text": tmp_path / "ppl_text_1" / "prompt_weights.json"}
+    # A variant stands in only for a method without plain rows; a run without the file is skipped.
+    files = prompt_weight_files([run("ppl", 3, label="v"), run("ppl_text", 4, has_file=False)], tmp_path / "r")
+    assert files == {"ppl": tmp_path / "v_3" / "prompt_weights.json"}
+
+
 def _lighting_file(successes: dict[str, dict[str, list[int]]]) -> dict:
     """A lighting file as ``recipes/eval_lighting.py`` writes it: ``{lighting: {skill: successes}}``."""
     lights = list(successes)
