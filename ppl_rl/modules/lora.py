@@ -11,6 +11,7 @@ takes seconds to import.
 
 from __future__ import annotations
 
+import re
 import warnings
 
 from torch import Tensor, nn
@@ -61,28 +62,42 @@ class TaskLoRA:
         self.target_modules = target_modules
         self.adapters: list[str] = []
         self.active_adapter: str | None = None
+        # peft names adapters inside parameter names, so they must be identifiers; a task name
+        # such as Meta-World's "door-open-v3" is stored under "door_open_v3".
+        self._keys: dict[str, str] = {}
+
+    @staticmethod
+    def adapter_key(task_name: str) -> str:
+        """The identifier under which ``task_name``'s adapter is stored (its name if it is one)."""
+        key = re.sub(r"\W", "_", task_name)
+        return key if key.isidentifier() else f"_{key}"
 
     def add_adapter(self, task_name: str, activate: bool = True) -> None:
         """Inject a new adapter named ``task_name`` (B initialised at zero: outputs unchanged).
 
         Args:
-            task_name: adapter name (e.g. the skill name); must be new and a valid identifier.
+            task_name: adapter name (e.g. the skill name); must be new. A name that is not a
+                Python identifier is stored under :meth:`adapter_key`, which must be new too.
             activate: make it the active, only trainable adapter. Defaults to ``True``.
         """
         from peft import LoraConfig, inject_adapter_in_model
 
         if task_name in self.adapters:
             raise ValueError(f"adapter {task_name!r} already exists; adapters: {self.adapters}")
-        if not task_name.isidentifier():
-            raise ValueError(f"adapter name must be a Python identifier, got {task_name!r}")
+        key = self.adapter_key(task_name)
+        clash = [t for t, k in self._keys.items() if k == key]
+        if clash:
+            raise ValueError(f"adapter {task_name!r} would be stored as {key!r}, the name of adapter "
+                             f"{clash[0]!r}'s; rename one of the two skills")
         config = LoraConfig(
             r=self.rank, lora_alpha=self.alpha, lora_dropout=self.dropout, target_modules=self.target_modules
         )
         with warnings.catch_warnings():
             # peft warns that a second adapter is being added: that is the point here.
             warnings.filterwarnings("ignore", message=".*multiple adapters.*")
-            inject_adapter_in_model(config, self.model, adapter_name=task_name)
+            inject_adapter_in_model(config, self.model, adapter_name=key)
         self.adapters.append(task_name)
+        self._keys[task_name] = key
         if activate:
             self.set_adapter(task_name)
         elif self.active_adapter is not None:
@@ -104,7 +119,7 @@ class TaskLoRA:
         for m in self.model.modules():  # after use_backbone
             if isinstance(m, BaseTunerLayer):
                 m.enable_adapters(True)
-        set_adapter(self.model, task_name, inference_mode=not trainable)
+        set_adapter(self.model, self._keys[task_name], inference_mode=not trainable)
         self.active_adapter = task_name
 
     def use_backbone(self) -> None:
@@ -134,8 +149,9 @@ class TaskLoRA:
         model computes with as :meth:`use` ``(task_name)``: every non-LoRA tensor and the task's own
         LoRA weights. peft's ``<layer>.base_layer.weight`` is reported as ``<layer>.weight``: with
         its adapters off a wrapper computes exactly its base layer, so the name must not matter."""
+        key = self._keys.get(task_name) if task_name is not None else None
         for name, value in named:
-            if not self._is_lora(name) or self._adapter_of(name) == task_name:
+            if not self._is_lora(name) or self._adapter_of(name) == key:
                 yield name.replace(".base_layer.", "."), value
 
     @staticmethod
@@ -154,7 +170,7 @@ class TaskLoRA:
         return {
             name: p
             for name, p in self.model.named_parameters()
-            if self._is_lora(name) and self._adapter_of(name) == task_name
+            if self._is_lora(name) and self._adapter_of(name) == self._keys[task_name]
         }
 
     def adapter_state_dict(self, task_name: str) -> dict[str, Tensor]:

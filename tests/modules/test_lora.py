@@ -106,3 +106,25 @@ def test_tensors_used_by_names_the_backbone_and_one_adapter():
     used_a = {n for n, _ in lora.tensors_used_by(named, "task_a")}
     assert used_a - bare == {n.replace(".base_layer.", ".") for n in lora.adapter_parameters("task_a")}
     assert not any(".task_b." in n for n in used_a)
+
+
+def test_task_names_that_are_not_identifiers_get_adapters_of_their_own():
+    # Meta-World's skill names ("door-open-v3") are not Python identifiers; peft's adapter names
+    # must be. Each such name gets its own adapter, trained and used under the task's name.
+    dit = PromptDiT(action_dim=4, horizon=16, n_cond_tokens=3, embed_dim=32, n_layers=2, dropout=0.0)
+    x, t, cond = _inputs()
+    lora = TaskLoRA(dit, rank=8)
+    lora.add_adapter("door-open-v3")
+    assert lora.adapters == ["door-open-v3"]
+    assert len(lora.adapter_parameters("door-open-v3")) == 2 * 2 * 4 * 2
+    _train(dit, lora)
+    after_a = dit(x, t, cond).detach()
+    lora.add_adapter("window-open-v3")
+    _train(dit, lora)
+    lora.use("door-open-v3")
+    assert torch.equal(dit(x, t, cond), after_a)
+    used = {n for n, _ in lora.tensors_used_by(dit.named_parameters(), "door-open-v3")}
+    assert used >= {n.replace(".base_layer.", ".") for n in lora.adapter_parameters("door-open-v3")}
+    assert not used & {n.replace(".base_layer.", ".") for n in lora.adapter_parameters("window-open-v3")}
+    with pytest.raises(ValueError, match="would be stored as 'door_open_v3'"):
+        lora.add_adapter("door_open_v3")
