@@ -149,7 +149,7 @@ class TaskLoRA:
         model computes with as :meth:`use` ``(task_name)``: every non-LoRA tensor and the task's own
         LoRA weights. peft's ``<layer>.base_layer.weight`` is reported as ``<layer>.weight``: with
         its adapters off a wrapper computes exactly its base layer, so the name must not matter."""
-        key = self._keys.get(task_name) if task_name is not None else None
+        key = self._keys.get(task_name)  # None (no adapter) for the backbone or a task without one
         for name, value in named:
             if not self._is_lora(name) or self._adapter_of(name) == key:
                 yield name.replace(".base_layer.", "."), value
