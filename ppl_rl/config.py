@@ -45,6 +45,14 @@ POLICY_STATES = ("privileged", "proprio")
 LIFELONG_LR: dict[str, float] = {"lora": 1e-2, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2,
                                  "ppl_alg1": 3e-2, "ppl_xattn": 3e-2}
 
+#: Backbone parts a PPL lifelong stage may also train for the decomposition diagnostic
+#: (``prompt.unfreeze``): the observation encoders (state and image), the text projection, the
+#: condition-token MLP, every layer's cross-attention (with its LayerNorm), every layer's
+#: self-attention (with its LayerNorm), every feed-forward (with its LayerNorm), the final LayerNorm
+#: and head, and the whole diffusion policy.
+UNFREEZE_PARTS: tuple[str, ...] = ("state_encoder", "text_proj", "cond_encoder", "cross_attn", "self_attn",
+                                   "ffn", "final", "backbone")
+
 #: Field metadata of a setting that only lifelong stages read (or that names the run): it may
 #: differ between a run and the run whose pre-training it copies (``pretrain_from``). The keys so
 #: marked are :func:`lifelong_only_keys`.
@@ -142,6 +150,11 @@ class PromptConfig:
     #: ``query`` raised grasp_banana and place_cube_on_plate (0.60 / 0.56 against 0.50 / 0.36) but
     #: not the five lifelong skills together (mean FWT 0.60 against 0.62).
     new_init: str = field(default="random", metadata=LIFELONG_ONLY)
+    #: Diagnostic, not a method: backbone parts (:data:`UNFREEZE_PARTS`) that a PPL lifelong stage
+    #: trains beside its new components, at ``train.lr_backbone`` (the rate sequential fine-tuning
+    #: uses). The parts are shared, so old skills' policies change with them (BWT is no longer 0 by
+    #: construction). It says which frozen part holds a new skill back (docs/PPL.md, section 5).
+    unfreeze: list[str] = field(default_factory=list, metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -508,6 +521,13 @@ def validate_config(cfg: Config) -> None:
     check_choice("prompt.placement", q.placement, PROMPT_PLACEMENTS, what="prompt placement")
     check_choice("prompt.new_init", q.new_init, NEW_COMPONENT_INITS, what="initialisation")
     check_int("prompt.query_dim", q.query_dim, 1)
+    for part in q.unfreeze:
+        if part not in UNFREEZE_PARTS:
+            raise config_error("prompt.unfreeze", q.unfreeze,
+                               f"unknown part {part!r}; valid: {', '.join(UNFREEZE_PARTS)}")
+    if q.unfreeze and (not cfg.method.startswith("ppl") or cfg.method == "ppl_alg1"):
+        raise config_error("prompt.unfreeze", q.unfreeze,
+                           f"only the PPL methods that freeze the backbone read it, not method={cfg.method}")
     modes = ", ".join(POOL_MODES)
     if not q.modes:
         raise config_error("prompt.modes", q.modes, f"must name at least one of {modes}")

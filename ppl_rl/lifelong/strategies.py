@@ -388,7 +388,40 @@ class PPLStrategy(Strategy):
         q = [p for p in self.query.parameters() if p.requires_grad]
         if q:
             groups.append({"params": q, "lr": lr})
+        extra = self.unfrozen_parameters()
+        if extra:
+            groups.append({"params": extra, "lr": self.cfg.train.lr_backbone})
         return groups
+
+    def unfrozen_parameters(self) -> list[nn.Parameter]:
+        """The backbone parameters of ``prompt.unfreeze`` (the decomposition diagnostic), made
+        trainable; none by default."""
+        parts = self.cfg.prompt.unfreeze
+        if not parts:
+            return []
+        policy, model = self.policy, self.policy.model
+        layers = list(model.layers)
+        modules = {
+            "state_encoder": [policy.state_encoder, policy.image_encoder],
+            "text_proj": [policy.text_proj],
+            "cond_encoder": [model.cond_encoder],
+            "cross_attn": [m for layer in layers for m in (layer.norm2, layer.cross_attn)],
+            "self_attn": [m for layer in layers for m in (layer.norm1, layer.self_attn)],
+            "ffn": [m for layer in layers for m in (layer.norm3, layer.ffn)],
+            "final": [model.ln_f, model.head],
+            "backbone": [policy],
+        }
+        params: dict[int, nn.Parameter] = {}
+        for part in parts:
+            for module in modules[part]:
+                if module is not None:
+                    params.update((id(p), p) for p in module.parameters())
+        if "cond_encoder" in parts or "backbone" in parts:
+            params[id(model.cond_pos_emb)] = model.cond_pos_emb
+        out = list(params.values())
+        for p in out:
+            p.requires_grad_(True)
+        return out
 
     def _new_component_init(self, data: Any) -> dict[str, Any]:
         """``PrimitivePromptPool.expand`` settings of a stage's new components."""
