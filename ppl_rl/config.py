@@ -45,6 +45,9 @@ POLICY_STATES = ("privileged", "proprio")
 LIFELONG_LR: dict[str, float] = {"lora": 1e-2, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2,
                                  "ppl_alg1": 3e-2, "ppl_xattn": 3e-2}
 
+#: Values of ``policy.state_encoder``.
+STATE_ENCODERS: tuple[str, ...] = ("flat", "entity")
+
 #: Backbone parts a PPL lifelong stage may also train for the decomposition diagnostic
 #: (``prompt.unfreeze``): the observation encoders (state and image), the text projection, the
 #: condition-token MLP, every layer's cross-attention (with its LayerNorm), every layer's
@@ -125,6 +128,10 @@ class PolicyConfig:
     #: constant). See docs/LEARNING.md for the probe that chose the default.
     state_bounds: str = field(default="data_or_env", metadata=OUTSIDE_POLICY_MODULE)
     ema_decay: float = field(default=0.995, metadata=OUTSIDE_POLICY_MODULE)
+    #: How the state becomes condition tokens: ``flat`` (one MLP over the whole state, one token per
+    #: observation step) or ``entity`` (the suite's entities, :mod:`ppl_rl.envs.entities`, each a
+    #: token through one shared encoder with an entity embedding; the privileged state only).
+    state_encoder: str = field(default="flat", metadata=OUTSIDE_POLICY_MODULE)
 
 
 @dataclass
@@ -509,6 +516,15 @@ def validate_config(cfg: Config) -> None:
     check_choice("policy.state", p.state, POLICY_STATES, what="policy state")
     if p.state == "proprio" and suite.proprio_dims is None:
         raise config_error("policy.state", p.state, f"suite {e.suite!r} does not name its proprioceptive dimensions")
+    check_choice("policy.state_encoder", p.state_encoder, STATE_ENCODERS, what="state encoder")
+    if p.state_encoder == "entity":
+        from ppl_rl.envs.entities import state_entities
+
+        if p.state != "privileged":
+            raise config_error("policy.state_encoder", p.state_encoder,
+                               f"reads the privileged state's entities, not policy.state={p.state}")
+        if state_entities(e.suite) is None:
+            raise config_error("policy.state_encoder", p.state_encoder, f"suite {e.suite!r} names no state entities")
 
     # --- prompt
     q = cfg.prompt

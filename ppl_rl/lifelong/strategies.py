@@ -36,7 +36,8 @@ from torch import nn
 
 from ppl_rl import keys
 from ppl_rl.config import LIFELONG_LR, METHODS, Config, policy_module_settings
-from ppl_rl.modules.actor import DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
+from ppl_rl.envs.entities import state_entities
+from ppl_rl.modules.actor import ChunkDiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
 from ppl_rl.modules.attention import projection_rms
 from ppl_rl.modules.lora import TaskLoRA
 from ppl_rl.modules.prompt_pool import PrimitivePromptPool
@@ -86,6 +87,7 @@ class Strategy:
                 prompt_placement=cfg.prompt.placement,
                 prompt_targets=self.prompt_targets,
                 image_shape=(3, cfg.env.image_size, cfg.env.image_size) if cfg.policy.use_image else None,
+                state_entities=state_entities(cfg.env.suite) if cfg.policy.state_encoder == "entity" else None,
                 **policy_module_settings(cfg.policy),
             )
         )
@@ -180,7 +182,7 @@ class Strategy:
             mode: ``"open"`` or ``"scoped"`` (prompt methods).
             seed: seed of the actor's sampling generator.
         """
-        actor = DiffusionActor(self.policy, prompt_module=self._eval_prompt_module(mode), seed=seed)
+        actor = ChunkDiffusionActor(self.policy, prompt_module=self._eval_prompt_module(mode), seed=seed)
         return TensorDictSequential(text_module, actor)
 
     def _eval_prompt_module(self, mode: str) -> TensorDictModuleBase | None:

@@ -1,6 +1,8 @@
 """Observation encoders producing condition tokens of width ``D`` for :class:`PromptDiT`.
 
 - :class:`StateEncoder`: one token per observation step from the low-dimensional state.
+- :class:`EntityStateEncoder`: one token per entity (gripper, each object, each articulation) and
+  observation step, every entity read by the same encoder with an embedding of its type.
 - :class:`ImageEncoder`: one token per observation step from a camera image (small conv stack with
   GroupNorm, spatial-softmax keypoints as in Diffusion Policy / robomimic, then a linear layer).
 - :class:`TextProjection`: one token from a frozen text embedding.
@@ -12,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["ImageEncoder", "SpatialSoftmax", "StateEncoder", "TextProjection"]
+__all__ = ["EntityStateEncoder", "ImageEncoder", "SpatialSoftmax", "StateEncoder", "TextProjection"]
 
 
 class StateEncoder(nn.Module):
@@ -42,6 +44,62 @@ class StateEncoder(nn.Module):
                 f"state history must be [B, n_obs_steps, {self.state_dim}], got {tuple(state_history.shape)}"
             )
         return self.net(state_history)
+
+
+class EntityStateEncoder(nn.Module):
+    """Shared per-entity MLP ``[B, n_obs, S] -> [B, n_obs * E, D]``.
+
+    The state is split into ``E`` entities (the gripper, each object's pose, each articulation),
+    each a list of state dimensions. Every entity's dimensions, zero-padded to the widest entity's
+    ``W``, go through one shared MLP whose first layer adds a learned embedding of the entity's
+    index. An object that no pre-training skill acts on is then read by the weights that read the
+    objects pre-training does use, instead of by input columns that no gradient shaped, and its
+    token can be attended to apart from the others.
+
+    Args:
+        state_dim: state width ``S``.
+        entities: the state dimensions of each entity, in token order.
+        embed_dim: token width ``D``.
+        hidden_dim: hidden width. Defaults to ``2 * embed_dim``.
+
+    Example:
+        >>> enc = EntityStateEncoder(6, [(0, 1, 2), (3, 4), (5,)], 32)
+        >>> enc(torch.randn(4, 2, 6)).shape
+        torch.Size([4, 6, 32])
+    """
+
+    def __init__(self, state_dim: int, entities, embed_dim: int, hidden_dim: int | None = None) -> None:
+        super().__init__()
+        entities = [tuple(int(i) for i in e) for e in entities]
+        if not entities or any(not e for e in entities):
+            raise ValueError(f"entities must be non-empty lists of state dimensions, got {entities}")
+        flat = [i for e in entities for i in e]
+        if min(flat) < 0 or max(flat) >= state_dim:
+            raise ValueError(f"entity dimensions must lie in [0, {state_dim}), got {entities}")
+        hidden_dim = hidden_dim or 2 * embed_dim
+        self.state_dim = state_dim
+        self.n_entities = len(entities)
+        width = max(len(e) for e in entities)
+        # Index state_dim is the zero column appended in forward (the padding).
+        index = torch.full((len(entities), width), state_dim, dtype=torch.long)
+        for k, e in enumerate(entities):
+            index[k, : len(e)] = torch.tensor(e)
+        self.register_buffer("index", index, persistent=False)
+        self.inp = nn.Linear(width, hidden_dim)
+        self.type_emb = nn.Parameter(torch.zeros(len(entities), hidden_dim))
+        nn.init.normal_(self.type_emb, std=0.02)
+        self.out = nn.Sequential(nn.Mish(), nn.Linear(hidden_dim, embed_dim))
+
+    def forward(self, state_history: Tensor) -> Tensor:
+        if state_history.dim() != 3 or state_history.shape[-1] != self.state_dim:
+            raise ValueError(
+                f"state history must be [B, n_obs_steps, {self.state_dim}], got {tuple(state_history.shape)}"
+            )
+        b, t, _ = state_history.shape
+        padded = F.pad(state_history, (0, 1))  # [B, T, S + 1], the last column 0
+        x = padded[..., self.index]  # [B, T, E, W]
+        h = self.out(self.inp(x) + self.type_emb)  # [B, T, E, D]
+        return h.reshape(b, t * self.n_entities, -1)
 
 
 class SpatialSoftmax(nn.Module):

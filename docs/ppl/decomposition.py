@@ -1,0 +1,113 @@
+"""The plasticity decomposition table and curves (docs/PPL.md, section 5) from the run folders of
+``docs/ppl/run_decomposition.sh``.
+
+    python docs/ppl/decomposition.py runs/decomp [--out docs/ppl/decomposition.md] [--figure docs/ppl/decomposition.png]
+
+One row per finished probe: what the lifelong stages train (``prompt.unfreeze`` and the other
+settings that differ from ``base``), the parameters a stage trains, the success of each skill at each
+of the stage's checkpoints (50 episodes each; the curve), the FWT (best checkpoint), its score on the
+test episodes, and the scoped BWT (0 for PPL by construction; what unfreezing a shared part costs the
+skills learned before). The figure draws each skill's checkpoint curve for every probe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+SKILLS = ["grasp_banana", "place_cube_on_plate", "put_mug_in_drawer"]
+ORDER = ["base", "+state_encoder", "+cross_attn", "+text_proj", "+cond_encoder", "+final", "+backbone",
+         "+self_attn", "+ffn", "m_new20", "steps8000", "lr1e-2", "lr1e-1"]
+
+
+def load(run: Path) -> dict | None:
+    path = run / "results.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def curves(r: dict) -> dict[str, list[tuple[int, float]]]:
+    """``{skill: [(step, success), ...]}`` of every lifelong stage's checkpoints."""
+    steps = r["config"]["train"]["lifelong_steps"]
+    out = {}
+    for stage in r["stages"][1:]:
+        cks = stage["checkpoints"]
+        k = len(cks)
+        out[stage["skills"][0]] = [(steps * (i + 1) // k, c["success_rate"]) for i, c in enumerate(cks)]
+    return out
+
+
+def row(name: str, r: dict) -> str:
+    scoped = r["lifelong"]["scoped"]
+    c = curves(r)
+    cells = []
+    for s in SKILLS:
+        pts = c.get(s)
+        cells.append("–" if pts is None else " / ".join(f"{v:.2f}" for _, v in pts))
+    fwt = scoped["fwt"]["mean"]
+    test = r.get("fwt_test", {}).get("scoped", {}).get("mean") if isinstance(r.get("fwt_test"), dict) else None
+    bwt = scoped["bwt"]["mean"]
+    bwt_pre = scoped.get("bwt_pretrain")
+    params = sorted({st["trainable_parameters"] for st in r["stages"][1:]})
+    cmd = f"`bash docs/ppl/run_decomposition.sh {name}`"
+    fmt = lambda x: "–" if x is None else f"{x:+.2f}" if x < 0 else f"{x:.2f}"  # noqa: E731
+    return (f"| {name} | {'/'.join(map(str, params))} | " + " | ".join(cells)
+            + f" | {fwt:.2f} | {fmt(test)} | {fmt(bwt)} | {fmt(bwt_pre)} | {cmd} |")
+
+
+def table(root: Path) -> str:
+    lines = ["| probe | trained per stage | " + " | ".join(f"{s} (4 checkpoints)" for s in SKILLS)
+             + " | FWT | FWT test | BWT | BWT pre-training | command |",
+             "|---|---:|" + "---|" * len(SKILLS) + "---:|---:|---:|---:|---|"]
+    names = [n for n in ORDER if (root / n).exists()] + sorted(
+        p.name for p in root.iterdir() if p.is_dir() and p.name not in ORDER and p.name != "demos")
+    for name in names:
+        r = load(root / name)
+        lines.append(row(name, r) if r else f"| {name} | (not finished) |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(root: Path, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(SKILLS), figsize=(4.2 * len(SKILLS), 3.6), sharey=True)
+    for name in ORDER:
+        r = load(root / name)
+        if r is None:
+            continue
+        c = curves(r)
+        style = {"lw": 2.5, "color": "k"} if name == "base" else {"lw": 1.3}
+        for ax, s in zip(axes, SKILLS):
+            if s in c:
+                x, y = zip(*c[s])
+                ax.plot(x, y, marker="o", ms=3, label=name, **style)
+    for ax, s in zip(axes, SKILLS):
+        ax.set_title(s)
+        ax.set_xlabel("lifelong steps")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success (50 episodes)")
+    axes[-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("root", type=Path)
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--figure", type=Path, default=None)
+    a = p.parse_args()
+    text = table(a.root)
+    if a.out:
+        a.out.write_text(text)
+    print(text)
+    if a.figure:
+        figure(a.root, a.figure)
+
+
+if __name__ == "__main__":
+    main()
