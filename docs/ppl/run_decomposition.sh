@@ -5,7 +5,8 @@
 # (a curve per stage), scoped mode only. `base` is PPL as it is and pre-trains (default profile); every
 # other probe copies its pre-training (pretrain_from) and changes one thing:
 #   +<part>   PPL plus one backbone part trainable (prompt.unfreeze, a diagnostic: BWT is not 0)
-#   the capacity and optimisation axes (components per skill, steps, learning rate).
+#   the capacity and optimisation axes (components per skill, steps, learning rate);
+#   `entity` pre-trains its own backbone whose state encoder reads each entity as a token.
 #
 #   bash docs/ppl/run_decomposition.sh [name ...]     (no name: all, in this order)
 #   python docs/ppl/decomposition.py runs/decomp      (the table and the curves figure)
@@ -31,9 +32,11 @@ declare -A probe=(
   [m_new20]="prompt.m_new=20 $copy"
   [lr1e-2]="train.lr_lifelong=1e-2 $copy"
   [lr1e-1]="train.lr_lifelong=1e-1 $copy"
+  # the backbone change: the state read per entity (its own pre-training, on the same demos)
+  [entity]="policy.state_encoder=entity data.root=$out/demos/tabletop_img64_warm_pre100_life50_seed0_dis"
 )
 order=(base +state_encoder +cross_attn +text_proj +cond_encoder +final +backbone +self_attn +ffn
-       m_new20 steps8000 lr1e-2 lr1e-1)
+       m_new20 steps8000 lr1e-2 lr1e-1 entity)
 names=("$@"); [ ${#names[@]} -eq 0 ] && names=("${order[@]}")
 for name in "${names[@]}"; do
   [ -n "${probe[$name]+x}" ] || { echo "unknown probe $name; valid: ${order[*]}" >&2; exit 2; }

@@ -342,3 +342,56 @@ def test_freezing_parameters_does_not_change_what_the_policy_computes(method):
     frozen = chunks()
     for mode in trainable:
         assert torch.equal(trainable[mode], frozen[mode]), mode
+
+
+@pytest.mark.parametrize(("part", "prefixes"), [
+    ("state_encoder", ("policy.state_encoder.",)),
+    ("text_proj", ("policy.text_proj.",)),
+    ("cond_encoder", ("policy.model.cond_encoder.", "policy.model.cond_pos_emb")),
+    ("cross_attn", tuple(f"policy.model.layers.{i}.{m}" for i in range(2) for m in ("norm2.", "cross_attn."))),
+    ("final", ("policy.model.ln_f.", "policy.model.head.")),
+])
+def test_unfreeze_diagnostic_trains_the_new_components_and_exactly_the_named_part(part, prefixes):
+    cfg = load_config(["profile=smoke", "method=ppl", f"prompt.unfreeze=[{part}]"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    s.setup_pretrain()
+    s.register_skill("grasp_cube", 0)
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    with_grad, trainable = _grads(s, cfg, groups)
+    newest = {f"pool.{x}.1" for x in ("P", "K", "A")}
+    part_params = {n for n, _ in s.modules.named_parameters() if n.startswith(prefixes)}
+    assert part_params and trainable == newest | part_params
+    assert with_grad <= trainable and with_grad & part_params
+    assert groups[-1]["lr"] == cfg.train.lr_backbone
+    # the pre-trained components stay frozen
+    assert not any(n.startswith(("pool.P.0", "pool.K.0", "pool.A.0", "query.")) for n in trainable)
+
+
+def test_unfreeze_backbone_trains_the_whole_policy_and_is_refused_outside_frozen_ppl():
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.unfreeze=[backbone]"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    s.setup_pretrain()
+    s.register_skill("grasp_cube", 0)
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    _, trainable = _grads(s, cfg, groups)
+    assert {n for n, _ in s.modules.named_parameters() if n.startswith("policy.")} <= trainable
+    for method in ("lora", "sequential", "ppl_alg1"):
+        with pytest.raises(ValueError, match="prompt.unfreeze"):
+            load_config(["profile=smoke", f"method={method}", "prompt.unfreeze=[state_encoder]"])
+    with pytest.raises(ValueError, match="unknown part 'encoder'"):
+        load_config(["profile=smoke", "prompt.unfreeze=[encoder]"])
+
+
+@pytest.mark.parametrize("method", ["multitask", "lora", "ppl"])
+def test_entity_state_encoder_gives_one_token_per_entity_and_step(method):
+    from ppl_rl.envs.entities import tabletop_entities
+
+    cfg = load_config(["profile=smoke", f"method={method}", "policy.state_encoder=entity"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    n_entities = len(tabletop_entities())
+    assert s.policy.config.n_cond_tokens == cfg.policy.n_obs_steps * n_entities + 1
+    groups = s.setup_pretrain()
+    with_grad, _ = _grads(s, cfg, groups, skill_id=0)
+    assert any(n.startswith("policy.state_encoder.type_emb") for n in with_grad)
+    with pytest.raises(ValueError, match="policy.state_encoder=entity: reads the privileged state"):
+        load_config(["profile=smoke", "policy.state_encoder=entity", "policy.state=proprio"])

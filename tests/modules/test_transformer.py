@@ -82,3 +82,26 @@ def test_moe_feed_forward_swaps_in_and_reports_balance_loss():
     assert torch.allclose(dit.denoise(x, t, cache), dit(x, t, cond, prompt), atol=1e-5)
     balance = dit.moe_balance_loss()
     assert balance.shape == () and balance >= 1.0 - 1e-5  # 1 is the minimum (uniform load)
+
+
+def test_entity_state_encoder_reads_every_entity_with_the_same_weights():
+    from ppl_rl.modules.encoders import EntityStateEncoder
+
+    torch.manual_seed(0)
+    enc = EntityStateEncoder(7, [(0, 1, 2), (3, 4, 5), (6,)], 16)
+    x = torch.randn(3, 2, 7)
+    out = enc(x)
+    assert out.shape == (3, 2 * 3, 16)
+    # Token order: step-major, entity-minor. Two entities with equal features and equal type
+    # embeddings give equal tokens: the encoder itself is shared.
+    with torch.no_grad():
+        enc.type_emb[1] = enc.type_emb[0]
+    x[..., 3:6] = x[..., 0:3]
+    out = enc(x)
+    torch.testing.assert_close(out[:, 0], out[:, 1])
+    # A narrower entity is zero-padded: its missing inputs do not read other dimensions.
+    y = x.clone()
+    y[..., 0:6] += 1.0
+    torch.testing.assert_close(enc(y)[:, 2], enc(x)[:, 2])
+    with pytest.raises(ValueError, match=r"entity dimensions must lie in \[0, 7\)"):
+        EntityStateEncoder(7, [(0, 7)], 16)
