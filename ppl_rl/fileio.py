@@ -13,13 +13,14 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text"]
+__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "sha256_file"]
 
 
 def _fsync_dir(path: Path) -> None:
@@ -71,3 +72,18 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     """Writes ``obj`` as indented JSON with sorted keys to ``path`` atomically (``NaN`` is refused)."""
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
+    """The hex sha256 of the file at ``path``, read in ``chunk``-byte blocks.
+
+    Example:
+        >>> import tempfile
+        >>> sha256_file(atomic_write_bytes(tempfile.mkdtemp() + "/x", b""))[:12]
+        'e3b0c44298fc'
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()

@@ -15,7 +15,6 @@ the error.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -28,7 +27,7 @@ import torch
 
 # The writers are re-exported: they lived here before ppl_rl.fileio, and code outside this
 # package's run-folder layer (docs/learning/plot.py) still imports them from this module.
-from ppl_rl.fileio import _fsync_dir, atomic_write_bytes, atomic_write_json, atomic_write_text
+from ppl_rl.fileio import _fsync_dir, atomic_write_bytes, atomic_write_json, atomic_write_text, sha256_file
 
 __all__ = [
     "CheckpointError",
@@ -94,14 +93,6 @@ def config_diff(old: Mapping[str, Any], new: Mapping[str, Any], added: Mapping[s
         if va != vb:
             lines.append(f"{key}: {va!r} -> {vb!r}")
     return lines
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _read_digests(sidecar: Path) -> list[str]:
@@ -263,12 +254,12 @@ class RunDir:
                 torch.save(obj, f)
                 f.flush()
                 os.fsync(f.fileno())
-            digest = _sha256_file(Path(tmp))
+            digest = sha256_file(Path(tmp))
             # Keep accepting the file now in place, if it is a good one (hashing it, not trusting the
             # sidecar's first line, which may name a save that crashed before its rename).
             previous = []
             if path.exists():
-                current = _sha256_file(path)
+                current = sha256_file(path)
                 if current in _read_digests(sidecar):
                     previous = [current]
             atomic_write_text(sidecar, "\n".join([digest, *previous]) + "\n")
@@ -308,7 +299,7 @@ class RunDir:
                 f"Checkpoint {path} has no digest file {sidecar.name}; it may be incomplete."
             )
         accepted = _read_digests(sidecar)
-        actual = _sha256_file(path)
+        actual = sha256_file(path)
         if actual not in accepted:
             raise CheckpointError(
                 f"Checkpoint {path} is corrupted or truncated: sha256 {actual[:12]}... does not "

@@ -200,6 +200,12 @@ class DemoDataset:
             where = getattr(self, "path", None) or "the given data"
             raise DemoDatasetError(f"DemoDataset: action_label={action_label!r} needs {label_key!r}, which the demos "
                                    f"at {where} do not store (collected before it existed); collect them again")
+        if (with_flow or with_image) and IMAGE not in data.keys(True, True):
+            where = getattr(self, "path", None) or "the given data"
+            wanted = " and ".join(n for n, on in (("the flow", with_flow), ("images", with_image)) if on)
+            raise DemoDatasetError(f"DemoDataset: the demos at {where} are state-only (no images, no flow; e.g. "
+                                   f"imported from a low-dim HDF5 file) and {wanted} were asked for; train a "
+                                   f"policy that reads the state only (e.g. method=ppl_text, policy.use_image=false)")
         self.action_label = action_label
         self.data = data
         self.meta = meta
@@ -228,8 +234,8 @@ class DemoDataset:
         self._episode = _plain(data.get(EPISODE))
         # Plain-Tensor views (no copy) of the large memory-mapped columns: indexing the
         # MemoryMappedTensor subclass goes through its Python __getitem__ on every batch.
-        self._flow = _view(data.get(FLOW))
-        self._image = _view(data.get(IMAGE))
+        self._flow = _view(data.get(FLOW)) if FLOW in data.keys(True, True) else None
+        self._image = _view(data.get(IMAGE)) if IMAGE in data.keys(True, True) else None
         starts, lengths = _episode_bounds(self._episode)
         self.episode_starts, self.episode_lengths = starts, lengths
         self._stats: dict | None = None
@@ -276,8 +282,9 @@ class DemoDataset:
         return int(self._action.shape[-1])
 
     @property
-    def image_size(self) -> int:
-        return int(self._image.shape[-1])
+    def image_size(self) -> int | None:
+        """Side of the stored images; ``None`` for a state-only folder."""
+        return None if self._image is None else int(self._image.shape[-1])
 
     def __len__(self) -> int:
         # One window per stored step (every step can be the last observation step).

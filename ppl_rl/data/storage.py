@@ -9,17 +9,23 @@ Layout of a skill folder (``<root>/<suite>/<skill>/``)::
 Rows of the storage are control steps, episodes back to back, with the keys
 ``EPISODE`` (int64), ``STEP`` (int64), ``STATE`` (float32 ``[S]``), ``IMAGE`` (uint8
 ``[3, H, W]``), ``FLOW`` (float16 ``[2, H, W]``, cast to float32 when sampled), ``ACTION``
-(float32 ``[A]``) and ``SKILL_ID`` (int64). The instruction is in ``meta.json`` only (a string
-per step would be wasted space). Episodes are stored unpadded, so the same folder serves any
+(float32 ``[A]``) and ``SKILL_ID`` (int64). ``IMAGE`` and ``FLOW`` are absent together from a
+*state-only* folder (e.g. one imported from robomimic's low-dim files), which only policies that
+read neither can train on. The instruction is in ``meta.json`` only (a string per step would be
+wasted space). Other files a writer puts beside ``storage/`` (:meth:`DemoWriter.side_file`, e.g.
+what an HDF5 import keeps of its source) travel with the folder. Episodes are stored unpadded, so the same folder serves any
 ``n_obs_steps``/``horizon``; window padding is index arithmetic in :mod:`ppl_rl.data.dataset`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +34,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage
 
 import ppl_rl
+from ppl_rl.fileio import atomic_write_json, sha256_file
 from ppl_rl.keys import ACTION, EPISODE, EXPERT_ACTION, FLOW, IMAGE, SKILL_ID, STATE, STEP
 
 #: Identifies a demo folder written by this module.
@@ -37,9 +44,12 @@ FORMAT_VERSION = 1
 META_FILE = "meta.json"
 STORAGE_DIR = "storage"
 #: Keys every stored step carries.
-STEP_KEYS = (EPISODE, STEP, STATE, IMAGE, FLOW, ACTION, SKILL_ID)
+STEP_KEYS = (EPISODE, STEP, STATE, ACTION, SKILL_ID)
 #: Keys an episode handed to :class:`DemoWriter` must carry (EPISODE and STEP are assigned).
-EPISODE_KEYS = (STATE, IMAGE, FLOW, ACTION)
+EPISODE_KEYS = (STATE, ACTION)
+#: The camera and its optical flow: stored for every episode of a folder, or (a state-only
+#: folder) for none.
+VISUAL_KEYS = (IMAGE, FLOW)
 #: Keys stored when the episodes carry them (all episodes of a folder, or none).
 OPTIONAL_KEYS = (EXPERT_ACTION,)
 _FLOW_DTYPE = torch.float16
@@ -68,12 +78,22 @@ def check_target(path: str | os.PathLike, overwrite: bool) -> None:
         )
 
 
-def _sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
+@contextlib.contextmanager
+def _quiet_torchrl() -> Iterator[None]:
+    # LazyMemmapStorage logs its initialisation at INFO on TorchRL's own (coloured, stdout)
+    # handler; a recipe's output is its result line, not TorchRL's bookkeeping.
+    torchrl_log = logging.getLogger("torchrl")
+    level = torchrl_log.level
+    torchrl_log.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        torchrl_log.setLevel(level)
+
+
+def has_images(data: TensorDictBase) -> bool:
+    """Whether a folder's storage holds images and flow (``False``: a state-only folder)."""
+    return IMAGE in data.keys(True, True)
 
 
 def _array_files(storage: Path) -> list[Path]:
@@ -94,18 +114,9 @@ def file_checksums(storage: str | os.PathLike) -> tuple[dict[str, dict[str, Any]
     files = {}
     for p in _array_files(storage):
         rel = p.relative_to(storage).as_posix()
-        files[rel] = {"bytes": p.stat().st_size, "sha256": _sha256_file(p)}
+        files[rel] = {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
     overall = hashlib.sha256("".join(f"{k}:{v['sha256']}\n" for k, v in sorted(files.items())).encode())
     return files, overall.hexdigest()
-
-
-def _write_json_atomic(path: Path, obj: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 class DemoWriter:
@@ -115,7 +126,9 @@ class DemoWriter:
     files sized for ``capacity`` steps) inside a temporary sibling folder; :meth:`finalize`
     compacts them into a tight ``TensorDict.memmap``, checksums the arrays, writes ``meta.json``
     last (tmp file + ``os.replace``) and only then swaps the folder into place. A crash at any
-    point leaves the target folder untouched (or, with ``overwrite``, the old folder intact).
+    point leaves the target folder untouched (or, with ``overwrite``, the old folder intact), and
+    :meth:`abort` (or leaving the ``with`` block on an error) also removes the parent folders the
+    writer created, so that a failed write leaves nothing behind.
 
     Args:
         path: target skill folder.
@@ -142,6 +155,8 @@ class DemoWriter:
         check_target(self.path, overwrite)
         self.overwrite = overwrite
         self.capacity = int(capacity)
+        # The folders this writer creates above the target, deepest first: removed again on abort.
+        self._created = [p for p in [self.path.parent, *self.path.parent.parents] if not p.exists()]
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.path.parent / f".{self.path.name}.tmp-{os.getpid()}"
         if self._tmp.exists():
@@ -151,6 +166,7 @@ class DemoWriter:
         self._n_steps = 0
         self._lengths: list[int] = []
         self._optional: tuple | None = None  # the optional keys, fixed by the first episode
+        self._visual: bool | None = None  # images and flow, fixed by the first episode
         self._done = False
 
     @property
@@ -161,13 +177,27 @@ class DemoWriter:
     def n_steps(self) -> int:
         return self._n_steps
 
+    def side_file(self, name: str) -> Path:
+        """Where to write a file that lives beside ``storage/`` in the finished folder.
+
+        The path is inside the writer's temporary folder, so the file appears with the folder
+        (atomically) or not at all. It is not part of the arrays' checksum: its writer records
+        what verifies it in the meta.
+        """
+        if self._done:
+            raise RuntimeError("DemoWriter: side_file after finalize/abort")
+        if not name or "/" in name or name.startswith(".") or name in (META_FILE, STORAGE_DIR, "scratch"):
+            raise ValueError(f"DemoWriter: {name!r} is not a valid side file name")
+        return self._tmp / name
+
     def add_episode(self, episode: TensorDictBase, skill_id: int | None = None) -> None:
         """Append one episode (a TensorDict of batch ``[T]``).
 
         Args:
-            episode: holds ``STATE`` float ``[T, S]``, ``IMAGE`` uint8 ``[T, 3, H, W]``,
-                ``FLOW`` float ``[T, 2, H, W]``, ``ACTION`` float ``[T, A]`` and optionally
-                ``SKILL_ID`` (``[T]`` or ``[T, 1]``). Other keys are ignored.
+            episode: holds ``STATE`` float ``[T, S]``, ``ACTION`` float ``[T, A]``, ``IMAGE``
+                uint8 ``[T, 3, H, W]`` with ``FLOW`` float ``[T, 2, H, W]`` (both, or neither in
+                every episode: a state-only folder) and optionally ``SKILL_ID`` (``[T]`` or
+                ``[T, 1]``) and ``EXPERT_ACTION``. Other keys are ignored.
             skill_id: used when ``episode`` has no ``SKILL_ID``.
         """
         if self._done:
@@ -178,12 +208,25 @@ class DemoWriter:
         missing = [k for k in EPISODE_KEYS if k not in episode.keys(True, True)]
         if missing:
             raise ValueError(f"DemoWriter: episode lacks keys {missing}; required: {list(EPISODE_KEYS)}")
-        img = episode.get(IMAGE)
-        flow = episode.get(FLOW)
-        if img.dtype != torch.uint8 or img.ndim != 4 or img.shape[1] != 3:
-            raise ValueError(f"DemoWriter: {IMAGE} must be uint8 [T, 3, H, W], got {img.dtype} {tuple(img.shape)}")
-        if flow.ndim != 4 or flow.shape[1] != 2 or flow.shape[2:] != img.shape[2:]:
-            raise ValueError(f"DemoWriter: {FLOW} must be [T, 2, H, W] matching the image, got {tuple(flow.shape)}")
+        present = [k for k in VISUAL_KEYS if k in episode.keys(True, True)]
+        if len(present) == 1:
+            raise ValueError(f"DemoWriter: episode carries {present[0]!r} alone; {list(VISUAL_KEYS)} are stored "
+                             f"together or not at all")
+        visual = bool(present)
+        if self._visual is None:
+            self._visual = visual
+        elif visual != self._visual:
+            raise ValueError(f"DemoWriter: episode {self.n_episodes} {'carries' if visual else 'lacks'} images, "
+                             f"the earlier ones {'do not' if visual else 'do'}; a folder stores them for all or none")
+        if visual:
+            img = episode.get(IMAGE)
+            flow = episode.get(FLOW)
+            if img.dtype != torch.uint8 or img.ndim != 4 or img.shape[1] != 3:
+                raise ValueError(f"DemoWriter: {IMAGE} must be uint8 [T, 3, H, W], got {img.dtype} "
+                                 f"{tuple(img.shape)}")
+            if flow.ndim != 4 or flow.shape[1] != 2 or flow.shape[2:] != img.shape[2:]:
+                raise ValueError(f"DemoWriter: {FLOW} must be [T, 2, H, W] matching the image, "
+                                 f"got {tuple(flow.shape)}")
         if SKILL_ID in episode:
             sid = episode.get(SKILL_ID).reshape(t).to(torch.int64)
         elif skill_id is not None:
@@ -209,15 +252,15 @@ class DemoWriter:
                 EPISODE: torch.full((t,), self.n_episodes, dtype=torch.int64),
                 STEP: torch.arange(t, dtype=torch.int64),
                 STATE: episode.get(STATE).to(torch.float32),
-                IMAGE: img,
-                FLOW: flow.to(_FLOW_DTYPE),
+                **({IMAGE: img, FLOW: flow.to(_FLOW_DTYPE)} if visual else {}),
                 ACTION: episode.get(ACTION).to(torch.float32),
                 SKILL_ID: sid,
                 **{k: episode.get(k).to(torch.float32) for k in optional},
             },
             batch_size=[t],
         )
-        self._scratch.set(torch.arange(self._n_steps, self._n_steps + t), row)
+        with _quiet_torchrl():
+            self._scratch.set(torch.arange(self._n_steps, self._n_steps + t), row)
         self._n_steps += t
         self._lengths.append(t)
 
@@ -254,7 +297,7 @@ class DemoWriter:
             files=files,
             checksum=checksum,
         )
-        _write_json_atomic(self._tmp / META_FILE, full)
+        atomic_write_json(self._tmp / META_FILE, full)
         self._swap()
         self._done = True
         return full
@@ -275,6 +318,11 @@ class DemoWriter:
         self._scratch = None
         if self._tmp.exists():
             shutil.rmtree(self._tmp, ignore_errors=True)
+        for folder in self._created:  # deepest first; only while empty (another writer may use it)
+            try:
+                folder.rmdir()
+            except OSError:
+                break
         self._done = True
 
     def __enter__(self) -> DemoWriter:  # noqa: PYI034
@@ -346,13 +394,16 @@ def open_demo_folder(path: str | os.PathLike, verify: bool = True) -> tuple[Tens
             raise DemoDatasetError(
                 f"{str(f)!r} is truncated or altered: {size} bytes, expected {info['bytes']}"
             )
-        if verify and _sha256_file(f) != info["sha256"]:
+        if verify and sha256_file(f) != info["sha256"]:
             raise DemoDatasetError(f"{str(f)!r}: checksum mismatch (sha256 differs from {META_FILE})")
     try:
         data = TensorDict.load_memmap(str(storage))
     except Exception as e:  # tensordict raises assorted errors on damaged json files
         raise DemoDatasetError(f"{str(storage)!r}: cannot open the memmap storage: {e}") from e
     missing = [k for k in STEP_KEYS if k not in data.keys(True, True)]
+    visual = [k for k in VISUAL_KEYS if k in data.keys(True, True)]
+    if len(visual) == 1:
+        missing.append([k for k in VISUAL_KEYS if k not in visual][0])
     if missing:
         raise DemoDatasetError(f"{str(storage)!r}: keys {missing} missing from the storage")
     if data.batch_size != torch.Size([meta["n_steps"]]):

@@ -258,28 +258,33 @@ def test_export_layout(tmp_path):
     out = export_hdf5(skill_dir(tmp_path / "demos", "robomimic", "lift"), tmp_path / "x" / "lift.hdf5",
                       progress=False)
     assert sorted(p.name for p in out.parent.iterdir()) == ["lift.hdf5"]  # no temporary file left
-    with h5py.File(out, "r") as f:
+    with h5py.File(out, "r") as f, h5py.File(tmp_path / "lift.hdf5", "r") as source:
         data = f["data"]
         assert sorted(data.keys()) == ["demo_0", "demo_10"]  # the names they were imported under
-        assert [n.decode() for n in f["mask/train"][()]] == ["demo_0", "demo_10"]
+        # Every mask of the source, restricted to the demos the folder holds.
+        assert [n.decode() for n in f["mask/train"][()]] == ["demo_10", "demo_0"]
+        assert f["mask/valid"].shape == (0,) and f["mask/valid"].dtype == source["mask/valid"].dtype
         assert data.attrs["total"] == LENGTHS[0] + LENGTHS[2]
-        env_args = json.loads(data.attrs["env_args"])
-        assert env_args["env_name"] == "Lift" and env_args["type"] == 1  # the source file's, kept
-        assert env_args["ppl_rl"]["state_keys"] == ROBOMIMIC_STATE
-        assert json.loads(data.attrs["problem_info"])["language_instruction"] == "lift the cube"
+        assert data.attrs["env_args"] == source["data"].attrs["env_args"]  # the source's, unchanged
+        assert json.loads(data.attrs["ppl_rl"])["state_keys"] == ROBOMIMIC_STATE
+        assert "problem_info" not in data.attrs  # robomimic's files have none; the instruction is in ppl_rl
+        assert json.loads(data.attrs["ppl_rl"])["meta"]["instruction"] == "lift the cube"
         for name in ("demo_0", "demo_10"):
             demo, src = data[name], arrays[name]
             t = len(src["actions"])
             assert demo.attrs["num_samples"] == t
             assert demo["obs/agentview_image"].dtype == np.uint8
             np.testing.assert_array_equal(demo["obs/agentview_image"][()], src["agentview_image"])
-            for k in ROBOMIMIC_STATE:  # the state split back into the keys it came from
-                np.testing.assert_array_equal(demo["obs"][k][()], src[k].astype(np.float32))
-            np.testing.assert_array_equal(demo["actions"][()], src["actions"].astype(np.float32))
-            np.testing.assert_array_equal(
-                demo["states"][()], np.concatenate([src[k] for k in ROBOMIMIC_STATE], 1).astype(np.float32))
-            assert demo["rewards"][()].tolist() == [0.0] * (t - 1) + [1.0]  # the file said: success
-            assert demo["dones"][()].tolist() == [0] * (t - 1) + [1]
+            for k in ROBOMIMIC_STATE:  # the source's keys, in the source's dtype (float64)
+                assert demo["obs"][k].dtype == np.float64
+                np.testing.assert_array_equal(demo["obs"][k][()], src[k])
+            np.testing.assert_array_equal(demo["actions"][()], src["actions"])
+            # The simulator states, not the policy's state vector; rewards and dones as they were.
+            for k in ("states", "rewards", "dones"):
+                assert demo[k].dtype == source["data"][name][k].dtype
+                np.testing.assert_array_equal(demo[k][()], source["data"][name][k][()])
+            assert demo["rewards"][()].tolist() == [0.0] * (t - 2) + [1.0, 1.0]
+            assert sorted(demo["next_obs"].keys()) == sorted(source["data"][name]["next_obs"].keys())
 
 
 def test_export_rewards_without_success_information_are_zero(tmp_path):
@@ -290,6 +295,8 @@ def test_export_rewards_without_success_information_are_zero(tmp_path):
         assert f["data/demo_0/rewards"][()].tolist() == [0.0] * 4
         assert list(f["data/demo_0/obs"].keys()) == ["agentview_rgb", FLOW_OBS_KEY, "state"]
         assert f["data/demo_0/obs/agentview_rgb"].shape == (4, 16, 16, 3)
+        # No simulator states to give: the policy's state is obs/state, never `states`.
+        assert "states" not in f["data/demo_0"]
 
 
 def test_export_refuses_bad_targets_and_folders(tmp_path):
@@ -344,7 +351,7 @@ BAD_INPUT = {
     "no mask": (lambda p: None, {"filter_key": "train"}, r"unknown filter key 'train'; valid: none"),
     "no instruction": (lambda p: _edit(p, lambda f: f["data"].attrs.__delitem__("problem_info")), {},
                        r"no instruction: the file has no problem_info.language_instruction"),
-    "no state keys": (lambda p: None, {"state_keys": None}, r"no state keys given; obs keys of demo_0: \["),
+    "no state keys": (lambda p: None, {"state_keys": None}, r"no state keys given; obs keys of data/demo_0: \["),
 }
 
 

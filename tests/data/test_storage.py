@@ -71,6 +71,8 @@ def test_writer_rejects_bad_episodes(tmp_path):
     with DemoWriter(tmp_path / "s", capacity=4) as w:
         ep = synthetic_episode(0, 3)
         with pytest.raises(ValueError, match="lacks keys"):
+            w.add_episode(ep.exclude(ACTION))
+        with pytest.raises(ValueError, match="alone; .* stored together or not at all"):
             w.add_episode(ep.exclude(FLOW))
         with pytest.raises(ValueError, match="uint8"):
             w.add_episode(ep.set(IMAGE, ep[IMAGE].float()))
@@ -144,3 +146,29 @@ def test_unreadable_meta(folder):
     (folder / META_FILE).write_text("{not json")
     with pytest.raises(DemoDatasetError, match="unreadable"):
         open_demo_folder(folder)
+
+
+def test_state_only_folder_round_trips_and_mixing_is_refused(tmp_path):
+    path = skill_dir(tmp_path, SUITE, "s")
+    with DemoWriter(path, capacity=10) as w:
+        w.add_episode(synthetic_episode(0, 4).exclude(IMAGE, FLOW))
+        with pytest.raises(ValueError, match="carries images, the earlier ones do not"):
+            w.add_episode(synthetic_episode(1, 3))
+        w.add_episode(synthetic_episode(1, 3).exclude(IMAGE, FLOW))
+        w.finalize({"skill": "s"})
+    data, meta = open_demo_folder(path)
+    assert IMAGE not in data.keys() and FLOW not in data.keys() and meta["n_steps"] == 7
+    assert torch.equal(data[STATE][4:], synthetic_episode(1, 3)[STATE])
+
+
+def test_failed_write_leaves_no_folder_it_created(tmp_path):
+    # The writer creates <root>/<suite>/ for its temporary folder; an abort removes it again,
+    # but never a folder that was there before.
+    with pytest.raises(RuntimeError, match="reading failed"), DemoWriter(tmp_path / "a" / "b" / "s", capacity=4) as w:
+        w.add_episode(synthetic_episode(0, 3))
+        raise RuntimeError("reading failed")
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "kept").mkdir()
+    with DemoWriter(tmp_path / "kept" / "suite" / "s", capacity=4) as w:
+        w.abort()
+    assert list(tmp_path.iterdir()) == [tmp_path / "kept"] and list((tmp_path / "kept").iterdir()) == []
