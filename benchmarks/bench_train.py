@@ -15,6 +15,14 @@ the two settings side by side show what that costs. ``--obs state,image`` also t
 with the paper's observation (``policy.use_image=true policy.state=proprio``: the agent-view
 image history through the conv encoder, proprioception only), the cost of image observations.
 
+``--roofline`` prints, per method and observation, the floating-point operations of a training
+step's forward and backward pass (counted with ``torch.utils.flop_counter.FlopCounterMode``) split
+into its parts (observation encoders, prompt query and pool, transformer, the rest: loss,
+normalisation, noise), each part's time when its recorded calls are replayed alone (forward and
+backward, the inputs it got in the step), the GFLOP/s achieved, and their fraction of this machine's
+matmul peak measured at the same thread count (a 1024 x 1024 x 1024 float32 ``torch.mm``). A part far
+below the peak is bound by overhead (many small kernels, Python), not by arithmetic.
+
 Demonstrations: ``--demos <root>`` (a demo root with ``tabletop/<skill>`` folders), else a few are
 collected into a temporary folder first (about a minute).
 
@@ -22,7 +30,7 @@ Usage::
 
     python benchmarks/bench_train.py [--batch 64] [--repeats 30] [--methods multitask,ppl] [--flow both|auto|always]
         [--optim for-loop,fused] [--obs state,image]
-        [--demos runs/demos/<tag> --skill grasp_cube]
+        [--demos runs/demos/<tag> --skill grasp_cube] [--roofline]
 """
 
 from __future__ import annotations
@@ -55,7 +63,112 @@ def _demos(root: str | None, skill: str) -> Path:
 
 
 #: ``--obs`` choices: the policy's observation settings.
-OBSERVATIONS = {"state": [], "image": ["policy.use_image=true", "policy.state=proprio"]}
+OBSERVATIONS = {"state": [], "image": ["policy.use_image=true", "policy.state=proprio"],
+                "entity": ["policy.state_encoder=entity"]}
+
+#: ``--roofline`` parts: a label and the strategy's submodules (by attribute path) that make it.
+PARTS = {"encoders": ("policy.state_encoder", "policy.image_encoder", "policy.text_proj"),
+         "prompt": ("query", "pool"), "transformer": ("policy.model",)}
+
+
+def matmul_peak(n: int = 1024, repeats: int = 10) -> float:
+    """Best GFLOP/s of an ``n``-cubed float32 matmul at the current thread count."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(3):
+        a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(repeats))
+    return 2 * n ** 3 / best / 1e9
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def _module(strategy, path: str):
+    obj = strategy
+    for name in path.split("."):
+        obj = getattr(obj, name, None)
+        if obj is None:
+            return None
+    return obj
+
+
+def _replay(calls) -> None:
+    """Forward and backward of every recorded ``(module, args, kwargs)`` call, inputs detached
+    (those that required a gradient in the step still do: their backward is part of the cost)."""
+    from torch.utils._pytree import tree_flatten, tree_map
+
+    def fresh(x):
+        if isinstance(x, torch.Tensor) and x.is_floating_point():
+            return x.detach().requires_grad_(x.requires_grad)
+        return x
+
+    for module, args, kwargs in calls:
+        out = module(*tree_map(fresh, args), **tree_map(fresh, kwargs))
+        leaves = [t for t in tree_flatten(out)[0] if isinstance(t, torch.Tensor) and t.requires_grad]
+        torch.autograd.backward(leaves, [torch.ones_like(t) for t in leaves])
+
+
+def _roofline(method: str, root: Path, skill: str, batch: int, repeats: int, obs: str) -> list[tuple]:
+    """``[(part, GFLOP per step, ms, GFLOP/s)]`` of one training step's forward and backward."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    cfg = load_config([f"method={method}", f"train.batch_size={batch}", *OBSERVATIONS[obs]])
+    torch.manual_seed(0)
+    text = make_text_encoder(cfg)
+    view = {"with_image": cfg.policy.use_image, "state_dims": policy_state_dims(cfg)}
+    probe = DemoDataset(root, skill, text_encoder=text, seed=0, **view)
+    strategy = make_strategy(cfg, probe.state_dim, probe.action_dim, text.embed_dim, compute_stats([probe]))
+    with_flow = bool(getattr(getattr(strategy, "query", None), "uses_flow", False))
+    ds = DemoDataset(root, skill, text_encoder=text, seed=0, with_flow=with_flow, **view)
+    strategy.setup_pretrain()
+    strategy.modules.train()
+    b = ds.sample(batch)
+
+    def step():
+        out = strategy.loss(b)
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+
+    calls: dict[str, list] = {part: [] for part in PARTS}
+    hooks = []
+    for part, paths in PARTS.items():
+        for path in paths:
+            m = _module(strategy, path)
+            if m is not None:
+                hooks.append(m.register_forward_pre_hook(
+                    lambda mod, args, kwargs, part=part: calls[part].append((mod, args, kwargs)), with_kwargs=True))
+    step()
+    for h in hooks:
+        h.remove()
+    rows = []
+    total_flops, total_ms = _flops(step), _median_ms(step, repeats)
+    rest_flops, rest_ms = total_flops, total_ms
+    for part, c in calls.items():
+        if not c:
+            continue
+        flops, ms = _flops(lambda c=c: _replay(c)), _median_ms(lambda c=c: _replay(c), repeats)
+        rows.append((part, flops / 1e9, ms, flops / 1e9 / (ms / 1e3)))
+        rest_flops, rest_ms = rest_flops - flops, rest_ms - ms
+    rows.append(("rest", rest_flops / 1e9, rest_ms, rest_flops / 1e9 / max(rest_ms / 1e3, 1e-9)))
+    rows.append(("step", total_flops / 1e9, total_ms, total_flops / 1e9 / (total_ms / 1e3)))
+    return rows
+
+
+def _flops(fn) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def _median_ms(fn, repeats: int) -> float:
+    for _ in range(2):
+        fn()
+    return statistics.median(_timed(fn) for _ in range(repeats)) * 1e3
 
 
 def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: str, impl: str,
@@ -110,11 +223,22 @@ def main() -> None:
     parser.add_argument("--skill", default="grasp_cube")
     parser.add_argument("--optim", default="for-loop,fused", help=f"AdamW implementations: {list(OPTIMIZER_IMPLS)}")
     parser.add_argument("--obs", default="state", help=f"policy observations: {list(OBSERVATIONS)}")
+    parser.add_argument("--roofline", action="store_true", help="FLOPs, time and GFLOP/s per part of a step")
     args = parser.parse_args()
     bad = [o for o in args.obs.split(",") if o not in OBSERVATIONS]
     if bad:
         parser.error(f"--obs {args.obs}: unknown {bad}; valid: {list(OBSERVATIONS)}")
     root = _demos(args.demos, args.skill)
+    if args.roofline:
+        peak = matmul_peak()
+        print(f"batch {args.batch}, {torch.get_num_threads()} threads; matmul peak {peak:.1f} GFLOP/s "
+              f"(1024^3 float32); forward + backward, median over {args.repeats} (ms)")
+        print(f"{'method':>10} {'obs':>6} {'part':>12} {'GFLOP':>8} {'ms':>8} {'GFLOP/s':>8} {'of peak':>8}")
+        for method in args.methods.split(","):
+            for obs in args.obs.split(","):
+                for part, gflop, ms, rate in _roofline(method, root, args.skill, args.batch, args.repeats, obs):
+                    print(f"{method:>10} {obs:>6} {part:>12} {gflop:8.3f} {ms:8.2f} {rate:8.1f} {rate / peak:8.1%}")
+        return
     flows = ("always", "auto") if args.flow == "both" else (args.flow,)
     print(f"batch {args.batch}, {torch.get_num_threads()} threads, median over {args.repeats} steps (ms)")
     print(f"{'method':>10} {'obs':>6} {'flow':>7} {'AdamW':>8} {'data':>7} {'forward':>8} {'backward':>9} {'optim':>7} {'ema':>6} "
