@@ -77,5 +77,12 @@ DIFFUSION_TIMESTEP = ("diffusion", "timestep")
 
 # --- evaluation -----------------------------------------------------------
 #: Seed of the initial state of the running evaluation episode, int64 ``[1]``; written by
-#: :class:`ppl_rl.evaluation.EpisodeSeeder` so every collected trajectory names its initial state.
+#: :class:`ppl_rl.evaluation.EpisodeSeeder` so every episode names its initial state.
 EPISODE_SEED = "episode_seed"
+#: Control steps taken so far in the running evaluation episode, int64 ``[1]`` (a
+#: ``torchrl.envs.StepCounter`` of the evaluation engine); with :data:`EPISODE_SEED` it names the
+#: draw of the episode's noise stream a chunk planner samples from.
+EPISODE_STEP = "episode_step"
+#: True at the first step of an episode, bool ``[1]``; written by ``torchrl.envs.InitTracker``
+#: (its default key), read by the rollout actor to re-plan.
+IS_INIT = "is_init"

@@ -26,7 +26,7 @@ from torchrl.envs import (CatFrames, CatTensors, Compose, DMControlWrapper, Doub
 from ppl_rl import keys
 from ppl_rl.cli import run_cli, user_errors
 from ppl_rl.config import check_choice, check_int
-from ppl_rl.modules.actor import DiffusionActor, DiffusionPolicy
+from ppl_rl.modules.actor import ChunkDiffusionActor, DiffusionPolicy
 from ppl_rl.modules.flow import OpticalFlowTransform
 from ppl_rl.modules.prompt_pool import PrimitivePromptPool
 from ppl_rl.modules.query import MotionAwareQuery
@@ -72,7 +72,7 @@ def make_agent(env: TransformedEnv, instruction: str, stats: dict):
                              num_inference_steps=4)
     policy.set_normalization_stats(stats)
     prompt = TensorDictSequential(query, pool)  # reads TEXT_EMBEDDING and FLOW, writes PROMPT
-    agent = TensorDictSequential(constant_text, DiffusionActor(policy, prompt_module=prompt, seed=0))
+    agent = TensorDictSequential(constant_text, ChunkDiffusionActor(policy, prompt_module=prompt, seed=0))
     return agent, policy, prompt
 
 

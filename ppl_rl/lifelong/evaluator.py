@@ -170,9 +170,9 @@ class StageEvaluator:
         The same digest at two stages means the policy acts on that skill bit for bit the same
         (how ``scoped`` PPL and task-specific adapters keep old skills exactly).
         """
-        actor = self._policy(skill, mode, seed=0).module[-1]
+        planner = self._policy(skill, mode, seed=0).module[-1].planner
         with torch.no_grad():
-            chunk = actor(self.data.probe(skill))[keys.ACTION_CHUNK]
+            chunk = planner(self.data.probe(skill))[keys.ACTION_CHUNK]
         return hashlib.sha256(chunk.contiguous().numpy().tobytes()).hexdigest()
 
     def prompt_weights(self, skills: list[str]) -> dict[str, list[list[float]]]:

@@ -1,14 +1,14 @@
 """TensorDict modules and transforms of PPL, usable one by one in any TorchRL agent.
 
 Chain: :class:`OpticalFlowTransform` (env or replay-buffer transform) -> :class:`TextEmbedding`
--> :class:`MotionAwareQuery` -> :class:`PrimitivePromptPool` -> :class:`DiffusionActor`
+-> :class:`MotionAwareQuery` -> :class:`PrimitivePromptPool` -> :class:`ChunkDiffusionActor`
 (a :class:`DiffusionPolicy` whose :class:`PromptDiT` prefixes every self-attention layer with
 the pool's prompt).
 """
 
 from __future__ import annotations
 
-from ppl_rl.modules.actor import EMA, DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
+from ppl_rl.modules.actor import EMA, ChunkDiffusionActor, DiffusionChunkPlanner, DiffusionPolicy, DiffusionPolicyConfig
 from ppl_rl.modules.attention import CrossAttention, PrefixSelfAttention, prefix_causal_mask
 from ppl_rl.modules.flow import (
     FLOW_BACKENDS,
@@ -31,7 +31,8 @@ __all__ = [
     "QUERY_TYPES",
     "TEXT_ENCODERS",
     "CrossAttention",
-    "DiffusionActor",
+    "ChunkDiffusionActor",
+    "DiffusionChunkPlanner",
     "DiffusionPolicy",
     "DiffusionPolicyConfig",
     "FlowEncoder",

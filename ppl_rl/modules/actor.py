@@ -1,15 +1,18 @@
-"""Diffusion policy over action chunks, its TensorDict actor with an action queue, and EMA weights.
+"""Diffusion policy over action chunks, its chunk planner and rollout actor, and EMA weights.
 
 - :class:`DiffusionPolicyConfig`: validated settings (LeRobot-style configuration dataclass).
 - :class:`DiffusionPolicy`: observation encoders + :class:`~ppl_rl.modules.transformer.PromptDiT` +
   :class:`~ppl_rl.modules.normalize.Normalizer` + diffusers schedulers (``DDPMScheduler`` for
   training, ``DDIMScheduler`` for inference). A pure ``nn.Module``: ``compute_loss`` and
   ``predict_chunk``.
-- :class:`DiffusionActor`: a TensorDict module for rollouts. It plans a chunk of ``horizon``
-  actions starting at the current observation step, executes its first ``n_action_steps``, then
-  plans again; elements whose ``"is_init"`` flag (TorchRL ``InitTracker``) is set re-plan at once.
-  An optional ``prompt_module`` (the query network + prompt pool) is called only when planning, so
-  the prompt is computed once per chunk.
+- :class:`DiffusionChunkPlanner`: a stateless TensorDict module that plans one chunk of
+  ``horizon`` actions per row, starting at the current observation step. An optional
+  ``prompt_module`` (the query network + prompt pool) runs with it, so the prompt is computed once
+  per chunk.
+- :class:`ChunkDiffusionActor`: the rollout actor, TorchRL's ``MultiStepActorWrapper`` over the
+  planner: it executes a chunk's first ``n_action_steps`` actions, then plans again; rows whose
+  ``"is_init"`` flag (TorchRL ``InitTracker``) is set re-plan at once. The queue lives in the
+  TensorDict.
 - :class:`EMA`: exponential moving average of the weights, on ``torch.optim.swa_utils``.
 """
 
@@ -26,6 +29,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torchrl.modules import MultiStepActorWrapper
 
 from ppl_rl.config import ConfigError, check_choice, check_float, check_int, config_error
 from ppl_rl.keys import (
@@ -33,21 +37,22 @@ from ppl_rl.keys import (
     ACTION_CHUNK,
     DIFFUSION_NOISE,
     DIFFUSION_TIMESTEP,
+    EPISODE_SEED,
+    EPISODE_STEP,
     IMAGE_HISTORY,
+    IS_INIT,
     PROMPT,
     STATE,
     STATE_HISTORY,
     TEXT_EMBEDDING,
 )
 from ppl_rl.modules.attention import PROMPT_PLACEMENTS
-from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
+from ppl_rl.modules.encoders import EntityStateEncoder, ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
 from ppl_rl.modules.transformer import PROMPT_TARGETS, PromptDiT
 
-__all__ = ["EMA", "PREDICTION_TYPES", "DiffusionActor", "DiffusionPolicy", "DiffusionPolicyConfig",
-           "check_policy_settings"]
-
-IS_INIT = "is_init"  # written by torchrl.envs.InitTracker
+__all__ = ["EMA", "PREDICTION_TYPES", "ChunkDiffusionActor", "DiffusionChunkPlanner", "DiffusionPolicy",
+           "DiffusionPolicyConfig", "check_policy_settings"]
 
 #: What the denoiser may predict: the clean action chunk or the noise (diffusers' names).
 PREDICTION_TYPES = ("sample", "epsilon")
@@ -130,6 +135,10 @@ class DiffusionPolicyConfig:
             :data:`~ppl_rl.modules.attention.PROMPT_PLACEMENTS`. Defaults to ``pre_proj``.
         prompt_targets: ``self`` or ``self_cross``
             (:data:`~ppl_rl.modules.transformer.PROMPT_TARGETS`). Defaults to ``self``.
+        state_entities: the state dimensions of each entity (gripper, objects, articulations): the
+            state is then read by :class:`~ppl_rl.modules.encoders.EntityStateEncoder`, one token
+            per entity and observation step; ``None`` (default): one token per step
+            (:class:`~ppl_rl.modules.encoders.StateEncoder`).
 
     Example:
         >>> cfg = DiffusionPolicyConfig(state_dim=10, action_dim=4, text_dim=384)
@@ -161,6 +170,7 @@ class DiffusionPolicyConfig:
     clip_sample: bool = True
     prompt_placement: str = "pre_proj"
     prompt_targets: str = "self"
+    state_entities: tuple[tuple[int, ...], ...] | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -180,11 +190,14 @@ class DiffusionPolicyConfig:
             self.image_shape = tuple(int(s) for s in self.image_shape)
             if len(self.image_shape) != 3:
                 raise ValueError(f"image_shape must be (C, H, W), got {self.image_shape}")
+        if self.state_entities is not None:
+            self.state_entities = tuple(tuple(int(i) for i in e) for e in self.state_entities)
 
     @property
     def n_cond_tokens(self) -> int:
         """Observation/text condition tokens (without the diffusion-step token)."""
-        n = self.n_obs_steps * (2 if self.image_shape is not None else 1)
+        per_step = len(self.state_entities) if self.state_entities is not None else 1
+        n = self.n_obs_steps * (per_step + (1 if self.image_shape is not None else 0))
         return n + (1 if self.text_dim > 0 else 0)
 
     def to_dict(self) -> dict:
@@ -243,7 +256,10 @@ class DiffusionPolicy(nn.Module):
         self.normalizer = Normalizer(
             {"state": c.state_norm, "action": "min_max"}, {"state": [c.state_dim], "action": [c.action_dim]}
         )
-        self.state_encoder = StateEncoder(c.state_dim, c.d_model)
+        self.state_encoder = (
+            StateEncoder(c.state_dim, c.d_model) if c.state_entities is None
+            else EntityStateEncoder(c.state_dim, c.state_entities, c.d_model)
+        )
         self.image_encoder = (
             ImageEncoder(c.d_model, in_channels=c.image_shape[0], n_keypoints=c.n_keypoints)
             if c.image_shape is not None
@@ -411,29 +427,39 @@ class DiffusionPolicy(nn.Module):
         return self.normalizer.unnormalize("action", sample)
 
 
-class DiffusionActor(TensorDictModuleBase):
-    """TensorDict actor with an action queue over :class:`DiffusionPolicy` chunks.
+class DiffusionChunkPlanner(TensorDictModuleBase):
+    """Plans one action chunk of :class:`DiffusionPolicy` per row of its input (no state kept).
 
     Reads :data:`~ppl_rl.keys.STATE_HISTORY`, :data:`~ppl_rl.keys.TEXT_EMBEDDING` (when the
     policy uses text), :data:`~ppl_rl.keys.IMAGE_HISTORY` (when it uses images) and, without a
     ``prompt_module``, an optional :data:`~ppl_rl.keys.PROMPT`; writes
-    :data:`~ppl_rl.keys.ACTION_CHUNK` ``[*B, horizon, A]`` (the chunk being executed) and
-    :data:`~ppl_rl.keys.ACTION` ``[*B, A]``. Works on unbatched env steps and on batched ones.
+    :data:`~ppl_rl.keys.ACTION_CHUNK` ``[*B, horizon, A]``, the chunk starting at the current
+    observation step. :class:`ChunkDiffusionActor` (TorchRL's ``MultiStepActorWrapper``) executes
+    the chunks; this module is what it calls on the rows that re-plan.
+
+    Sampling noise, per row:
+
+    - with :data:`~ppl_rl.keys.EPISODE_SEED` and :data:`~ppl_rl.keys.EPISODE_STEP` in the input
+      (the evaluation engine stamps them), the chunk planned at step ``t`` of an episode takes draw
+      number ``t // n_action_steps`` of a generator seeded with the episode seed: each episode has
+      its own noise stream, whatever rows are planned beside it and whichever process runs it;
+    - otherwise one draw ``[rows, horizon, A]`` from the module's generator (``seed``), or from
+      torch's global generator when ``seed`` is ``None``.
 
     Args:
         policy: the :class:`DiffusionPolicy`.
         prompt_module: optional TensorDict module writing ``PROMPT`` (query network + pool); it is
-            run only on the elements that re-plan, once per chunk.
-        n_action_steps: executed actions per chunk; defaults to ``policy.config.n_action_steps``.
+            run on the rows being planned, once per chunk.
+        n_action_steps: executed actions per chunk (the episode-stream draw index is
+            ``step // n_action_steps``); defaults to ``policy.config.n_action_steps``.
         use_prompt: read ``PROMPT`` from the input when no ``prompt_module`` is given.
             Defaults to ``True``.
-        seed: seed of a private ``torch.Generator`` for deterministic sampling (``None``: the
-            global RNG). :meth:`reset` with a seed restarts it.
-        min_plan_rows: a planning call with fewer rows is padded (copies of its first row,
-            discarded) to this many. MKL's float32 GEMM takes another path, with other rounding,
-            for very small row counts (measured here: ``M < 16`` rows for 384-wide inputs), so
-            without padding a chunk planned alone would differ in the last bits from the same
-            chunk planned beside others, and a batched evaluation would not reproduce a
+        seed: seed of the module's own ``torch.Generator`` (``None``: the global RNG).
+        min_plan_rows: a planning call with fewer rows is padded (copies of its first row, with
+            zero noise, discarded) to this many. MKL's float32 GEMM takes another path, with other
+            rounding, for very small row counts (measured here: ``M < 16`` rows for 384-wide
+            inputs), so without padding a chunk planned alone would differ in the last bits from
+            the same chunk planned beside others, and a batched evaluation would not reproduce a
             one-at-a-time one. Defaults to 16; 1 disables it.
 
     Example:
@@ -441,10 +467,10 @@ class DiffusionActor(TensorDictModuleBase):
         >>> policy.normalizer.set_stats({"state": dict(min=-torch.ones(10), max=torch.ones(10)),
         ...                              "action": dict(min=-torch.ones(4), max=torch.ones(4))})
         >>> from tensordict import TensorDict
-        >>> actor = DiffusionActor(policy, seed=0)
+        >>> planner = DiffusionChunkPlanner(policy, seed=0)
         >>> td = TensorDict({STATE_HISTORY: torch.zeros(2, 2, 10)}, batch_size=[2])
-        >>> actor(td)[ACTION].shape
-        torch.Size([2, 4])
+        >>> planner(td)[ACTION_CHUNK].shape
+        torch.Size([2, 16, 4])
     """
 
     def __init__(
@@ -471,88 +497,111 @@ class DiffusionActor(TensorDictModuleBase):
             in_keys += [k for k in getattr(prompt_module, "in_keys", []) if k not in in_keys]
         elif use_prompt:
             in_keys.append(PROMPT)  # optional: used when present
-        self.in_keys = in_keys
-        self.out_keys = [ACTION_CHUNK, ACTION]
-        self.generator: torch.Generator | None = None
-        self._seed = seed
-        self._chunk: Tensor | None = None
-        self._step: Tensor | None = None
-        self._row_generators: list[torch.Generator] | None = None
-        self.reset(seed)
+        self.in_keys = in_keys + [EPISODE_SEED, EPISODE_STEP]  # optional: the episodes' noise streams
+        self.out_keys = [ACTION_CHUNK]
+        self.generator = None if seed is None else torch.Generator(device=policy.device).manual_seed(seed)
 
-    def set_episode_seeds(self, seeds: list[int] | None) -> None:
-        """One sampling generator per batch row, seeded with that row's episode seed.
-
-        Row ``i`` then draws its noise from its own stream, so a batched evaluation gives each
-        episode the noise a one-at-a-time evaluation gives it (which seeds the global generator
-        with the episode seed), whatever runs in the other rows. ``None`` restores the default.
-        """
-        self._row_generators = None if seeds is None else [
-            torch.Generator(device=self.policy.device).manual_seed(int(s)) for s in seeds
-        ]
-
-    def reset(self, seed: int | None = None) -> None:
-        """Empty the action queue (and restart the sampling generator when seeded)."""
-        self._chunk, self._step = None, None
-        seed = self._seed if seed is None else seed
-        if seed is not None:
-            self._seed = seed
-            self.generator = torch.Generator(device=self.policy.device).manual_seed(seed)
-
-    def _plan(self, td: TensorDictBase, rows: Tensor, pad: int) -> Tensor:
+    def _episode_noise(self, seeds: Tensor, steps: Tensor) -> list[Tensor]:
         c = self.policy.config
-        shape = (c.horizon, c.action_dim)
-        if self._row_generators is not None:
-            if len(self._row_generators) <= int(rows.max()):
-                raise ValueError(f"set_episode_seeds gave {len(self._row_generators)} generators for a batch "
-                                 f"with row {int(rows.max())}")
-            noise = [torch.randn(shape, generator=self._row_generators[i], device=self.policy.device)
-                     for i in rows.tolist()]
-        else:
-            noise = list(torch.randn((rows.numel(), *shape), generator=self.generator, device=self.policy.device))
-        # Padding rows draw nothing: the real rows' streams do not depend on the padding.
-        noise = torch.stack(noise + [torch.zeros(shape, device=self.policy.device)] * pad)
-        prompt = None
-        if self.prompt_module is not None:
-            td = self.prompt_module(td)
-            # A prompt module may legitimately write no prompt (a skill learned without prompts).
-            prompt = td.get(PROMPT, None)
-        elif self.use_prompt:
-            prompt = td.get(PROMPT, None)
-        return self.policy.predict_chunk(td, prompt=prompt, noise=noise)
+        shape, out = (c.horizon, c.action_dim), []
+        for s, t in zip(seeds.reshape(-1).tolist(), steps.reshape(-1).tolist()):
+            g = torch.Generator(device=self.policy.device).manual_seed(int(s))
+            for _ in range(int(t) // self.n_action_steps):  # the stream's earlier draws
+                torch.randn(shape, generator=g, device=self.policy.device)
+            out.append(torch.randn(shape, generator=g, device=self.policy.device))
+        return out
+
+    def _noise(self, flat: TensorDictBase) -> list[Tensor]:
+        c = self.policy.config
+        seeds = flat.get(EPISODE_SEED, None)
+        if seeds is not None:
+            steps = flat.get(EPISODE_STEP, None)
+            if steps is None:
+                raise KeyError(f"{EPISODE_SEED!r} without {EPISODE_STEP!r}: an episode's noise stream needs "
+                               "the step of the episode (torchrl.envs.StepCounter)")
+            return self._episode_noise(seeds, steps)
+        n = flat.batch_size[0]
+        return list(torch.randn((n, c.horizon, c.action_dim), generator=self.generator, device=self.policy.device))
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict.batch_size
         flat = tensordict.reshape(-1) if len(batch_shape) else tensordict.unsqueeze(0)
         n = flat.batch_size[0]
-        if self._chunk is None or self._chunk.shape[0] != n:
-            c = self.policy.config
-            self._chunk = torch.zeros(n, c.horizon, c.action_dim, device=self.policy.device)
-            self._step = torch.full((n,), self.n_action_steps, dtype=torch.long, device=self.policy.device)
-        need = self._step >= self.n_action_steps
-        is_init = flat.get(IS_INIT, None)
-        if is_init is not None:
-            need = need | is_init.reshape(n, -1).any(-1).to(need.device)
-        if need.any():
-            # The whole step is passed on (not only `in_keys`): the prompt module may read keys
-            # decided after construction (the skill id once the pool is switched to "scoped").
-            idx = need.nonzero().squeeze(-1)
-            # Padding rows (copies of the first) up to `min_plan_rows`: see the class docstring.
-            pad = max(self.min_plan_rows - idx.numel(), 0)
-            rows = torch.cat([idx, idx[:1].expand(pad)]) if pad else idx
-            sub = flat.exclude("next")
-            if rows.numel() != n or pad:
-                sub = sub[rows]
-            chunk = self._plan(sub.clone(False), idx, pad)
-            self._chunk[idx] = chunk[: idx.numel()].to(self._chunk.dtype)
-            self._step[idx] = 0
-        action = self._chunk[torch.arange(n, device=self._chunk.device), self._step]
-        self._step += 1
         c = self.policy.config
-        tensordict.set(ACTION_CHUNK, self._chunk.clone().reshape(*batch_shape, c.horizon, c.action_dim))
-        tensordict.set(ACTION, action.reshape(*batch_shape, c.action_dim))
+        noise = self._noise(flat)
+        # Padding rows (copies of the first, zero noise: they draw nothing) up to `min_plan_rows`.
+        pad = max(self.min_plan_rows - n, 0)
+        noise = torch.stack(noise + [torch.zeros(c.horizon, c.action_dim, device=self.policy.device)] * pad)
+        # The whole input is passed on (not only `in_keys`): the prompt module may read keys
+        # decided after construction (the skill id once the pool is switched to "scoped").
+        sub = flat.exclude("next")
+        if pad:
+            sub = sub[torch.cat([torch.arange(n), torch.zeros(pad, dtype=torch.long)])]
+        sub = sub.clone(False)
+        prompt = None
+        if self.prompt_module is not None:
+            sub = self.prompt_module(sub)
+            # A prompt module may legitimately write no prompt (a skill learned without prompts).
+            prompt = sub.get(PROMPT, None)
+        elif self.use_prompt:
+            prompt = sub.get(PROMPT, None)
+        chunk = self.policy.predict_chunk(sub, prompt=prompt, noise=noise)[:n]
+        tensordict.set(ACTION_CHUNK, chunk.reshape(*batch_shape, c.horizon, c.action_dim))
         return tensordict
+
+
+class ChunkDiffusionActor(MultiStepActorWrapper):
+    """The rollout actor: TorchRL's ``MultiStepActorWrapper`` over a :class:`DiffusionChunkPlanner`.
+
+    It plans a chunk of ``horizon`` actions, executes its first ``n_action_steps``, then plans
+    again; rows whose ``"is_init"`` flag (TorchRL ``InitTracker``) is set re-plan at once. The
+    action queue lives in the TensorDict (the chunk under :data:`~ppl_rl.keys.ACTION_CHUNK`, the
+    actions taken from it under the wrapper's ``"counter"``), not in the module, so one actor
+    serves any number of envs and batch sizes. Writes :data:`~ppl_rl.keys.ACTION` ``[*B, A]``.
+    The planner (with its optional prompt module) runs only on the rows that re-plan.
+
+    Args: those of :class:`DiffusionChunkPlanner`.
+
+    Example:
+        >>> policy = DiffusionPolicy(state_dim=10, action_dim=4, d_model=32, n_layers=1)
+        >>> policy.normalizer.set_stats({"state": dict(min=-torch.ones(10), max=torch.ones(10)),
+        ...                              "action": dict(min=-torch.ones(4), max=torch.ones(4))})
+        >>> from tensordict import TensorDict
+        >>> actor = ChunkDiffusionActor(policy, seed=0)
+        >>> td = TensorDict({STATE_HISTORY: torch.zeros(2, 2, 10), "is_init": torch.ones(2, 1, dtype=torch.bool)},
+        ...                 batch_size=[2])
+        >>> actor(td)[ACTION].shape
+        torch.Size([2, 4])
+    """
+
+    def __init__(
+        self,
+        policy: DiffusionPolicy,
+        prompt_module: nn.Module | None = None,
+        n_action_steps: int | None = None,
+        use_prompt: bool = True,
+        seed: int | None = None,
+        min_plan_rows: int = 16,
+    ) -> None:
+        planner = DiffusionChunkPlanner(policy, prompt_module=prompt_module, n_action_steps=n_action_steps,
+                                        use_prompt=use_prompt, seed=seed, min_plan_rows=min_plan_rows)
+        super().__init__(planner, n_steps=policy.config.horizon, action_keys=[ACTION], chunk_keys=[ACTION_CHUNK],
+                         init_key=IS_INIT, replan_interval=planner.n_action_steps)
+
+    @property
+    def planner(self) -> DiffusionChunkPlanner:
+        """The wrapped :class:`DiffusionChunkPlanner`."""
+        return self.actor
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims:
+            return super().forward(tensordict)
+        # The wrapper selects the re-planning rows with a mask over the batch dimensions, which
+        # gives an unbatched step (an env of batch size []) a leading dimension its cache keeps:
+        # such a step runs as a batch of one.
+        out = super().forward(tensordict.unsqueeze(0))
+        return tensordict.update(out.select(*self.out_keys, strict=False).squeeze(0))
 
 
 class EMA:

@@ -26,7 +26,12 @@ __all__ = ["DiffusionLoss"]
 
 
 class DiffusionLoss(LossModule):
-    """Epsilon-prediction loss of :class:`~ppl_rl.modules.actor.DiffusionPolicy` on demo windows.
+    """Denoising loss of :class:`~ppl_rl.modules.actor.DiffusionPolicy` on demo windows.
+
+    The denoiser's target is the policy's ``prediction_type``: the clean action chunk
+    (``"sample"``, the experiments' default) or the noise (``"epsilon"``). (TorchRL's own
+    diffusion behaviour-cloning loss is ``torchrl.objectives.DiffusionBCLoss``; this one is named
+    apart from it.)
 
     ``forward(td)`` returns a TensorDict with ``loss_diffusion`` (and ``loss_moe_balance``, the
     weighted router balance loss, when the policy uses the MoE feed-forward); diagnostics are

@@ -1,4 +1,5 @@
-"""DiffusionPolicy, DiffusionActor (action queue), Normalizer, encoders and EMA."""
+"""DiffusionPolicy, DiffusionChunkPlanner, ChunkDiffusionActor (TorchRL's MultiStepActorWrapper), Normalizer,
+encoders and EMA."""
 
 from __future__ import annotations
 
@@ -7,8 +8,25 @@ import torch
 from tensordict import TensorDict
 
 from ppl_rl.config import ConfigError
-from ppl_rl.keys import ACTION, ACTION_CHUNK, IMAGE_HISTORY, PROMPT, STATE, STATE_HISTORY, TEXT_EMBEDDING
-from ppl_rl.modules.actor import EMA, DiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
+from ppl_rl.keys import (
+    ACTION,
+    ACTION_CHUNK,
+    EPISODE_SEED,
+    EPISODE_STEP,
+    IMAGE_HISTORY,
+    IS_INIT,
+    PROMPT,
+    STATE,
+    STATE_HISTORY,
+    TEXT_EMBEDDING,
+)
+from ppl_rl.modules.actor import (
+    EMA,
+    ChunkDiffusionActor,
+    DiffusionChunkPlanner,
+    DiffusionPolicy,
+    DiffusionPolicyConfig,
+)
 from ppl_rl.modules.encoders import ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
 
@@ -157,44 +175,87 @@ class _CountingPolicy:
         policy.predict_chunk = predict
 
 
+def _first_step(td: TensorDict) -> TensorDict:
+    td[IS_INIT] = torch.ones(*td.batch_size, 1, dtype=torch.bool)
+    return td
+
+
+def _next_step(out: TensorDict) -> TensorDict:
+    """The actor's output as the next step's input (as a rollout keeps it): not a first step."""
+    out[IS_INIT] = torch.zeros(*out.batch_size, 1, dtype=torch.bool)
+    return out
+
+
+def test_actor_is_torchrl_multistep_wrapper_and_does_not_shadow_torchrl_names():
+    import torchrl.modules
+    import torchrl.objectives
+
+    import ppl_rl.modules
+    import ppl_rl.objectives
+
+    actor = ChunkDiffusionActor(_policy())
+    assert isinstance(actor, torchrl.modules.MultiStepActorWrapper)
+    assert isinstance(actor.planner, DiffusionChunkPlanner) and actor.planner.out_keys == [ACTION_CHUNK]
+    ours = set(ppl_rl.modules.__all__) | set(ppl_rl.objectives.__all__)
+    assert not ours & (set(dir(torchrl.modules)) | set(dir(torchrl.objectives)))
+
+
 def test_actor_queue_executes_n_action_steps_then_replans():
     policy = _policy()
     counter = _CountingPolicy(policy)
-    actor = DiffusionActor(policy, seed=0, min_plan_rows=1)
-    assert actor.out_keys == [ACTION_CHUNK, ACTION]
-    td = TensorDict({STATE_HISTORY: torch.randn(2, S), TEXT_EMBEDDING: torch.randn(DT)}, [])  # unbatched
+    actor = ChunkDiffusionActor(policy, seed=0, min_plan_rows=1)
+    assert ACTION in actor.out_keys and ACTION_CHUNK in actor.out_keys
+    td = _first_step(TensorDict({STATE_HISTORY: torch.randn(2, S), TEXT_EMBEDDING: torch.randn(DT)}, []))
     actions, chunks = [], []
     for _ in range(9):
-        out = actor(td.clone())
-        actions.append(out[ACTION])
-        chunks.append(out[ACTION_CHUNK])
-    assert out[ACTION].shape == (A,) and out[ACTION_CHUNK].shape == (16, A)
+        td = actor(td)
+        actions.append(td[ACTION])
+        chunks.append(td[ACTION_CHUNK])
+        td = _next_step(td)
+    assert td[ACTION].shape == (A,) and td[ACTION_CHUNK].shape == (16, A)
     assert len(counter.calls) == 2  # planned at step 0 and step 8
     for i in range(8):
         assert torch.equal(actions[i], chunks[0][i])  # executes chunk[0:n_action_steps]
     assert torch.equal(actions[8], chunks[8][0]) and not torch.equal(chunks[8], chunks[0])
 
 
-def test_actor_is_init_resets_only_flagged_elements_and_batch_change_resets():
+def test_actor_is_init_replans_only_flagged_rows():
     policy = _policy()
     counter = _CountingPolicy(policy)
-    actor = DiffusionActor(policy, n_action_steps=4, seed=0, min_plan_rows=1)
-    td = _obs(3)
-    td["is_init"] = torch.tensor([[True], [True], [True]])
-    actor(td.clone())
-    td["is_init"] = torch.tensor([[False], [True], [False]])
-    out = actor(td.clone())
+    actor = ChunkDiffusionActor(policy, n_action_steps=4, seed=0, min_plan_rows=1)
+    td = actor(_first_step(_obs(3)))
+    td[IS_INIT] = torch.tensor([[False], [True], [False]])
+    out = actor(td)
     assert counter.calls[-1][0] == 1 and len(counter.calls) == 2
-    assert torch.equal(out[ACTION][1], out[ACTION_CHUNK][1, 0])  # element 1 restarted its chunk
-    assert torch.equal(out[ACTION][0], out[ACTION_CHUNK][0, 1])  # element 0 went on
-    td["is_init"] = torch.zeros(3, 1, dtype=torch.bool)
-    actor(td.clone())
-    actor(td.clone())
+    assert torch.equal(out[ACTION][1], out[ACTION_CHUNK][1, 0])  # row 1 restarted its chunk
+    assert torch.equal(out[ACTION][0], out[ACTION_CHUNK][0, 1])  # row 0 went on
+    td = actor(_next_step(out))
+    td = actor(_next_step(td))
     assert len(counter.calls) == 2
-    actor(td.clone())  # elements 0 and 2 have executed n_action_steps=4 actions
+    actor(_next_step(td))  # rows 0 and 2 have executed n_action_steps=4 actions
     assert counter.calls[-1][0] == 2
-    actor(_obs(5))  # new batch size: everybody re-plans
-    assert counter.calls[-1][0] == 5
+
+
+def test_one_actor_serves_two_envs():
+    # The queue lives in each env's TensorDict: interleaving two streams changes neither.
+    policy = _policy()
+    actor = ChunkDiffusionActor(policy, min_plan_rows=1)
+    seeded = lambda td, s: td.update({EPISODE_SEED: torch.full((td.shape[0], 1), s),
+                                      EPISODE_STEP: torch.zeros(td.shape[0], 1, dtype=torch.long)})
+    a, b = _first_step(seeded(_obs(2), 1)), _first_step(seeded(_obs(5), 2))
+    alone = []
+    x = a.clone()
+    for t in range(10):
+        x = actor(x)
+        alone.append(x[ACTION].clone())
+        x = _next_step(x)
+        x[EPISODE_STEP] += 1
+    for t in range(10):
+        a, b = actor(a), actor(b)
+        assert torch.equal(a[ACTION], alone[t])
+        a, b = _next_step(a), _next_step(b)
+        a[EPISODE_STEP] += 1
+        b[EPISODE_STEP] += 1
 
 
 def test_actor_prompt_module_runs_once_per_chunk():
@@ -211,18 +272,19 @@ def test_actor_prompt_module_runs_once_per_chunk():
             td[PROMPT] = td[TEXT_EMBEDDING][:, None, None, :].expand(-1, 2, 8, -1).repeat(1, 1, 1, 2)
             return td
 
-    actor = DiffusionActor(policy, prompt_module=FakePromptModule(), seed=0, min_plan_rows=1)
-    td = _obs(2)
+    actor = ChunkDiffusionActor(policy, prompt_module=FakePromptModule(), seed=0, min_plan_rows=1)
+    td = _first_step(_obs(2))
     for _ in range(8):
-        actor(td.clone())
+        td = _next_step(actor(td))
     assert runs == [2] and counter.calls[0][1] == (2, 2, 8, 32)
+    assert PROMPT not in td.keys()  # the planner's intermediate outputs stay in the planner
 
 
 def test_actor_seeded_sampling_is_reproducible():
     policy = _policy()
     td = _obs(2)
-    a = DiffusionActor(policy, seed=7)(td.clone())[ACTION_CHUNK]
-    b = DiffusionActor(policy, seed=7)(td.clone())[ACTION_CHUNK]
+    a = DiffusionChunkPlanner(policy, seed=7)(td.clone())[ACTION_CHUNK]
+    b = DiffusionChunkPlanner(policy, seed=7)(td.clone())[ACTION_CHUNK]
     assert torch.equal(a, b)
 
 
@@ -263,13 +325,13 @@ def test_actor_with_scoped_prompt_pool_pipeline():
     pipeline = TensorDictSequential(
         TensorDictModule(torch.nn.Linear(DT, 8), [TEXT_EMBEDDING], [PROMPT_QUERY]), pool
     )
-    actor = DiffusionActor(policy, prompt_module=pipeline, seed=0)
+    actor = ChunkDiffusionActor(policy, prompt_module=pipeline, seed=0)
     pool.mode = "scoped"  # switched after the actor was built: the skill id must still reach it
     td = _obs(2)
     td[SKILL_ID] = torch.zeros(2, 1, dtype=torch.long)
-    out = actor(td.clone())
+    out = actor(_first_step(td.clone()))
     assert out[ACTION].shape == (2, A)
-    reference = DiffusionActor(policy, seed=0)
+    reference = DiffusionChunkPlanner(policy, seed=0)
     td_prompt = pipeline(td.clone())
     assert torch.equal(reference(td_prompt)[ACTION_CHUNK], out[ACTION_CHUNK])
 
@@ -326,7 +388,7 @@ def test_actor_in_a_torchrl_rollout_replans_on_reset():
     )
     policy = _policy(text_dim=0)
     counter = _CountingPolicy(policy)
-    rollout = env.rollout(25, DiffusionActor(policy, seed=0), break_when_any_done=False)
+    rollout = env.rollout(25, ChunkDiffusionActor(policy, seed=0), break_when_any_done=False)
     assert rollout[ACTION].shape == (25, A) and rollout[ACTION_CHUNK].shape == (25, 16, A)
     # Plans at steps 0 and 8, at the reset of step 10, then 18, and the reset of step 20.
     assert len(counter.calls) == 5
@@ -338,24 +400,38 @@ def test_a_chunk_planned_alone_equals_it_planned_beside_others():
     # Why planning pads to min_plan_rows: without it, a 1-row GEMM takes another MKL path.
     policy = _policy(d_model=64, n_heads=4)
     obs = _obs(20)
-    seeds = list(range(100, 120))
-    alone = DiffusionActor(policy)
-    alone.set_episode_seeds(seeds[3:4])
-    together = DiffusionActor(policy)
-    together.set_episode_seeds(seeds)
-    one = alone(obs[3:4].clone())[ACTION_CHUNK][0]
-    many = together(obs.clone())[ACTION_CHUNK][3]
+    obs[EPISODE_SEED] = torch.arange(100, 120)[:, None]
+    obs[EPISODE_STEP] = torch.full((20, 1), 8)
+    planner = DiffusionChunkPlanner(policy)
+    one = planner(obs[3:4].clone())[ACTION_CHUNK][0]
+    many = planner(obs.clone())[ACTION_CHUNK][3]
     assert torch.equal(one, many)
+
+
+def test_episode_noise_stream_is_draw_step_over_n_action_steps():
+    # Row i at step t samples draw t // n_action_steps of a generator seeded with its episode seed.
+    policy = _policy()
+    obs = _obs(2)
+    obs[EPISODE_SEED] = torch.tensor([[5], [6]])
+    obs[EPISODE_STEP] = torch.tensor([[0], [16]])
+    planner = DiffusionChunkPlanner(policy, min_plan_rows=1)
+    g5, g6 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(6)
+    noise6 = [torch.randn(16, A, generator=g6) for _ in range(3)][-1]
+    noise = torch.stack([torch.randn(16, A, generator=g5), noise6])
+    assert torch.equal(planner(obs.clone())[ACTION_CHUNK], policy.predict_chunk(obs, noise=noise))
+    del obs[EPISODE_STEP]
+    with pytest.raises(KeyError, match="step"):
+        planner(obs)
 
 
 def test_padding_rows_are_dropped():
     policy = _policy()
     counter = _CountingPolicy(policy)
-    actor = DiffusionActor(policy, seed=0)  # min_plan_rows=16
+    planner = DiffusionChunkPlanner(policy, seed=0)  # min_plan_rows=16
     obs = _obs(3)
-    out = actor(obs.clone())
+    out = planner(obs.clone())
     assert counter.calls[-1][0] == 16 and out[ACTION_CHUNK].shape == (3, 16, A)
     # The padding copies row 0; rows 1 and 2 are the real ones, not copies.
     assert not torch.equal(out[ACTION_CHUNK][1], out[ACTION_CHUNK][0])
     with pytest.raises(ValueError, match="min_plan_rows"):
-        DiffusionActor(policy, min_plan_rows=0)
+        DiffusionChunkPlanner(policy, min_plan_rows=0)
