@@ -45,6 +45,9 @@ POLICY_STATES = ("privileged", "proprio")
 LIFELONG_LR: dict[str, float] = {"lora": 1e-2, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2,
                                  "ppl_alg1": 3e-2, "ppl_xattn": 3e-2}
 
+#: Values of ``baseline.lora_targets``.
+LORA_TARGETS: tuple[str, ...] = ("attention", "attention_ffn", "all")
+
 #: Values of ``policy.state_encoder``.
 STATE_ENCODERS: tuple[str, ...] = ("flat", "entity")
 
@@ -167,6 +170,11 @@ class PromptConfig:
 @dataclass
 class BaselineConfig:
     lora_rank: int = field(default=8, metadata=LIFELONG_ONLY)
+    #: What a LoRA adapter adapts (:data:`LORA_TARGETS`): ``attention`` (the query, key, value and
+    #: output projections of every self- and cross-attention: TAIL's choice, the default),
+    #: ``attention_ffn`` (and every feed-forward), ``all`` (every linear layer of the policy, the
+    #: observation encoders, condition MLP and head included).
+    lora_targets: str = field(default="attention", metadata=LIFELONG_ONLY)
     moe_experts: int = 4
     moe_top_k: int = 2
     #: ER: episodes kept per earlier skill.
@@ -554,6 +562,7 @@ def validate_config(cfg: Config) -> None:
     # --- baselines
     b = cfg.baseline
     check_int("baseline.lora_rank", b.lora_rank, 1)
+    check_choice("baseline.lora_targets", b.lora_targets, LORA_TARGETS, what="LoRA target set")
     check_int("baseline.moe_experts", b.moe_experts, 1)
     check_int("baseline.moe_top_k", b.moe_top_k, 1, b.moe_experts, f"baseline.moe_experts={b.moe_experts}")
     check_int("baseline.er_episodes_per_skill", b.er_episodes_per_skill, 1)
@@ -620,6 +629,8 @@ def load_run_config(run_dir) -> Config:
     if not cfg_file.exists():
         raise config_error("run_dir", str(run_dir), "no run there (missing config.json)")
     stored = json.loads(cfg_file.read_text())
+    # The folder is where it is now, wherever it was made (a run folder may be moved or copied).
+    stored["run_dir"] = str(run_dir)
     for key, value in ADDED_SETTINGS.items():
         node = stored
         *parents, leaf = key.split(".")

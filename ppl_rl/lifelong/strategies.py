@@ -26,6 +26,7 @@ method                         pre-training         new skill            sees ol
 from __future__ import annotations
 
 import hashlib
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -39,7 +40,7 @@ from ppl_rl.config import LIFELONG_LR, METHODS, Config, policy_module_settings
 from ppl_rl.envs.entities import state_entities
 from ppl_rl.modules.actor import ChunkDiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
 from ppl_rl.modules.attention import projection_rms
-from ppl_rl.modules.lora import TaskLoRA
+from ppl_rl.modules.lora import DEFAULT_LORA_TARGETS, TaskLoRA
 from ppl_rl.modules.prompt_pool import PrimitivePromptPool
 from ppl_rl.modules.query import MotionAwareQuery
 from ppl_rl.objectives.diffusion import DiffusionLoss
@@ -284,7 +285,7 @@ class LoRAStrategy(Strategy):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.lora = TaskLoRA(self.policy.model, rank=self.cfg.baseline.lora_rank)
+        self.lora = lora_adapters(self.policy, self.cfg.baseline.lora_targets, self.cfg.baseline.lora_rank)
         self._training_skill: str | None = None
 
     def setup_stage(self, stage: int, skill: str, skill_id: int, data: Any = None) -> ParamGroups:
@@ -305,6 +306,22 @@ class LoRAStrategy(Strategy):
     def _fingerprint_tensors(self, skill: str, skill_id: int, mode: str):
         # A skill's policy reads the backbone and its own adapter only (none for pre-training skills).
         yield from self.lora.tensors_used_by(super()._fingerprint_tensors(skill, skill_id, mode), skill)
+
+
+def lora_adapters(policy: DiffusionPolicy, targets: str, rank: int) -> TaskLoRA:
+    """The :class:`TaskLoRA` of ``baseline.lora_targets=targets`` over ``policy``.
+
+    ``attention`` adapts the transformer's attention projections (:data:`DEFAULT_LORA_TARGETS`,
+    injected into ``policy.model`` as before the setting existed, so parameter names and
+    fingerprints are unchanged); the wider sets adapt the named linear layers of the whole policy.
+    """
+    if targets == "attention":
+        return TaskLoRA(policy.model, rank=rank)
+    linear = [name for name, m in policy.named_modules() if isinstance(m, nn.Linear)]
+    if targets == "attention_ffn":
+        linear = [n for n in linear if re.fullmatch(DEFAULT_LORA_TARGETS, n) or re.fullmatch(r".*layers\.\d+\.ffn\..*", n)]
+    pattern = "|".join(re.escape(n) for n in linear)
+    return TaskLoRA(policy, rank=rank, target_modules=f"^({pattern})$")
 
 
 class PPLStrategy(Strategy):

@@ -395,3 +395,22 @@ def test_entity_state_encoder_gives_one_token_per_entity_and_step(method):
     assert any(n.startswith("policy.state_encoder.type_emb") for n in with_grad)
     with pytest.raises(ValueError, match="policy.state_encoder=entity: reads the privileged state"):
         load_config(["profile=smoke", "policy.state_encoder=entity", "policy.state=proprio"])
+
+
+@pytest.mark.parametrize(("targets", "must", "must_not"), [
+    ("attention", ("self_attn.q_proj", "cross_attn.out_proj"), ("ffn.", "state_encoder", "head")),
+    ("attention_ffn", ("self_attn.k_proj", "ffn.fc1"), ("state_encoder", "head")),
+    ("all", ("self_attn.v_proj", "ffn.fc2", "state_encoder.net.0", "text_proj.proj", "head"), ()),
+])
+def test_lora_target_sets_adapt_the_named_layers_and_train_only_the_new_adapter(targets, must, must_not):
+    cfg = load_config(["profile=smoke", "method=lora", f"baseline.lora_targets={targets}"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    s.setup_pretrain()
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    s.register_skill("grasp_banana", 4)
+    with_grad, trainable = _grads(s, cfg, groups)
+    adapted = {n.rsplit(".lora_", 1)[0] for n in trainable}
+    assert all(any(m in a for a in adapted) for m in must), adapted
+    assert not any(m in a for a in adapted for m in must_not), adapted
+    assert trainable == {n for n, _ in s.modules.named_parameters() if "lora_" in n and ".grasp_banana." in n}
+    assert with_grad <= trainable
