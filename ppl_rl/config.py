@@ -610,6 +610,9 @@ ADDED_SETTINGS: dict[str, Any] = {
     "prompt.placement": "pre_proj_raw",
     "prompt.new_init": "random",
     "train.lr_lifelong_backbone": 1e-4,  # read only by ppl_alg1, added with it
+    "prompt.unfreeze": [],  # the decomposition diagnostic; nothing unfrozen before it
+    "policy.state_encoder": "flat",
+    "baseline.lora_targets": "attention",
 }
 
 
