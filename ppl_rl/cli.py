@@ -2,7 +2,9 @@
 
 A bad override or path is the user's to fix, and a traceback only hides the one line that says
 how; a bug is ours, and keeps its traceback. The line between them is drawn where the input is
-read: :func:`user_errors` marks what goes wrong there, :func:`run_cli` reports it.
+read: :func:`user_errors` marks what goes wrong there, :func:`run_cli` reports it. Damaged or
+mismatched files the user brings (a run folder's journal or checkpoint, a demo folder) are the
+user's as well, wherever they are found: :func:`run_cli` reports those errors the same way.
 
 Example (a recipe's last lines)::
 
@@ -48,6 +50,17 @@ def user_errors() -> Iterator[None]:
         raise ConfigError(line) from err
 
 
+def _file_errors() -> tuple[type[BaseException], ...]:
+    """The error classes of damaged user files, from the modules that define them, once loaded
+    (an error of a module never imported cannot have been raised)."""
+    found = []
+    for module, name in (("ppl_rl.rundir", "RunFolderError"), ("ppl_rl.data.storage", "DemoDatasetError")):
+        cls = getattr(sys.modules.get(module), name, None)
+        if cls is not None:
+            found.append(cls)
+    return tuple(found)
+
+
 def _debug() -> bool:
     return os.environ.get("PPL_DEBUG", "").strip().lower() not in ("", "0", "false", "no")
 
@@ -60,14 +73,16 @@ def run_cli(main: Callable[[list[str] | None], object], argv: list[str] | None =
             recipes return their results, for callers that import them) means success.
         argv: the arguments (``None``: ``main`` reads ``sys.argv[1:]``).
 
-    Other exceptions propagate unchanged (a traceback: a bug, not a usage error). With
-    ``PPL_DEBUG=1`` in the environment a :class:`ConfigError` propagates as well, to show where it
-    was raised.
+    A damaged run or demo folder (:class:`~ppl_rl.rundir.RunFolderError`, e.g. a checkpoint whose
+    digest does not match; :class:`~ppl_rl.data.storage.DemoDatasetError`, e.g. a truncated memmap)
+    is reported the same way. Other exceptions propagate unchanged (a traceback: a bug, not a
+    usage error). With ``PPL_DEBUG=1`` in the environment those errors propagate as well, to show
+    where they were raised.
     """
     try:
         status = main(argv)
-    except ConfigError as err:
-        if _debug():
+    except Exception as err:
+        if not isinstance(err, (ConfigError, *_file_errors())) or _debug():
             raise
         line = (str(err).splitlines() or [type(err).__name__])[0]
         print(f"error: {line}", file=sys.stderr)

@@ -7,6 +7,10 @@ A run folder holds::
     <run>/checkpoints/<name>.pt          checkpoints (torch.save)
     <run>/checkpoints/<name>.pt.sha256   their digests
 
+The folder's location is not part of its configuration: a run folder moved or copied elsewhere
+resumes there (:data:`LOCATION_KEYS` are left out of the comparison; nothing inside the folder
+refers to where it is).
+
 Every file is written atomically (:mod:`ppl_rl.fileio`: temporary file in the same folder, ``fsync``,
 ``os.replace``), so a crash leaves either the previous file or the new one, never a torn one. A
 checkpoint's digest is checked on load, so a truncated or corrupted file is detected and named in
@@ -25,14 +29,18 @@ from typing import Any
 
 import torch
 
+from ppl_rl.config import ConfigError
+
 # The writers are re-exported: they lived here before ppl_rl.fileio, and code outside this
 # package's run-folder layer (docs/learning/plot.py) still imports them from this module.
 from ppl_rl.fileio import _fsync_dir, atomic_write_bytes, atomic_write_json, atomic_write_text, sha256_file
 
 __all__ = [
+    "LOCATION_KEYS",
     "CheckpointError",
     "ConfigMismatchError",
     "RunDir",
+    "RunFolderError",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
@@ -45,11 +53,25 @@ CHECKPOINT_DIR = "checkpoints"
 _DIGEST_SUFFIX = ".sha256"
 
 
-class ConfigMismatchError(ValueError):
-    """An existing run folder was opened with a different configuration."""
+#: Settings that say where the run folder is, not how the run computes: never a difference
+#: between the configuration a folder was made with and the one it is resumed with.
+LOCATION_KEYS = ("run_dir",)
 
 
-class CheckpointError(RuntimeError):
+class ConfigMismatchError(ConfigError):
+    """An existing run folder was opened with a different configuration.
+
+    A :class:`~ppl_rl.config.ConfigError` (so a ``ValueError``): its one-line message lists every
+    difference, and the recipes report it as ``error: <message>`` with exit status 2.
+    """
+
+
+class RunFolderError(RuntimeError):
+    """A file of a run folder (journal, checkpoint) is missing, truncated or corrupted; the message
+    is one line naming it. The recipes report it as ``error: <message>`` with exit status 2."""
+
+
+class CheckpointError(RunFolderError):
     """A checkpoint is missing, truncated or corrupted."""
 
 
@@ -68,7 +90,8 @@ def flatten_config(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 _MISSING = "<missing>"
 
 
-def config_diff(old: Mapping[str, Any], new: Mapping[str, Any], added: Mapping[str, Any] | None = None) -> list[str]:
+def config_diff(old: Mapping[str, Any], new: Mapping[str, Any], added: Mapping[str, Any] | None = None,
+                ignore: tuple[str, ...] = ()) -> list[str]:
     """Lists the differences between two (nested) configurations as ``"key: old -> new"`` lines.
 
     Keys of nested dicts are joined with dots; a key present on one side only shows ``<missing>``
@@ -81,12 +104,15 @@ def config_diff(old: Mapping[str, Any], new: Mapping[str, Any], added: Mapping[s
             value that computes what the code before it computed (``{"eval.workers": 1}``). A key
             missing from ``old`` is no difference when ``new`` has it at that value, or at ``None``
             (the neutral default of an added setting).
+        ignore: flattened keys never listed (e.g. :data:`LOCATION_KEYS`).
     """
     a = flatten_config(json.loads(json.dumps(old, default=str)))
     b = flatten_config(json.loads(json.dumps(new, default=str)))
     added = json.loads(json.dumps(dict(added or {}), default=str))
     lines = []
     for key in sorted(set(a) | set(b)):
+        if key in ignore:
+            continue
         va, vb = a.get(key, _MISSING), b.get(key, _MISSING)
         if va == _MISSING and (vb is None or (key in added and added[key] == vb)):
             continue
@@ -117,9 +143,12 @@ class RunDir:
             that computes what the earlier code did (:func:`config_diff`): such a run resumes
             when its configuration lacks them and the new one has that value.
 
+    The folder's own location (:data:`LOCATION_KEYS`, e.g. ``run_dir``) is not compared: a folder
+    moved or copied elsewhere resumes there. ``config.json`` keeps the configuration as created.
+
     Raises:
         ConfigMismatchError: the folder holds a run created with another configuration; the
-            message lists every difference as ``key: old -> new``.
+            one-line message lists every difference as ``key: old -> new``.
         FileExistsError: the folder holds a run and neither ``resume`` nor ``overwrite`` is set.
 
     Example:
@@ -150,17 +179,18 @@ class RunDir:
                     "or overwrite=True to delete it."
                 )
             else:
-                old = json.loads(cfg_file.read_text())
+                try:
+                    old = json.loads(cfg_file.read_text())
+                except (OSError, json.JSONDecodeError) as e:
+                    raise RunFolderError(f"{cfg_file} is unreadable ({e}); the run folder is damaged") from None
                 # A setting added to the package after the run was made, at ``None`` or at the
                 # value that reproduces the code that made the run, is not a difference.
-                diff = config_diff(old, self.config, added=added_settings)
+                diff = config_diff(old, self.config, added=added_settings, ignore=LOCATION_KEYS)
                 if diff:
                     raise ConfigMismatchError(
-                        f"Run folder {self.path} was created with a different configuration "
-                        f"(key: old -> new):\n  "
-                        + "\n  ".join(diff)
-                        + "\nUse another run folder, or overwrite=True to start afresh."
-                    )
+                        f"run folder {self.path} was created with a different configuration "
+                        f"(key: old -> new): {'; '.join(diff)}; use another run_dir, or overwrite=true "
+                        f"to start afresh")
         self.path.mkdir(parents=True, exist_ok=True)
         if not cfg_file.exists():
             atomic_write_json(cfg_file, self.config)
@@ -177,10 +207,10 @@ class RunDir:
         try:
             state = json.loads(self.state_file.read_text())
         except json.JSONDecodeError as e:
-            raise RuntimeError(f"Progress journal {self.state_file} is not valid JSON: {e}") from e
+            raise RunFolderError(f"Progress journal {self.state_file} is not valid JSON: {e}") from e
         if not isinstance(state, dict) or not isinstance(state.get("done"), dict):
             # A damaged file, not a caller's type mistake: same error as the JSON failure above.
-            raise RuntimeError(f"Progress journal {self.state_file} lacks a 'done' mapping.")  # noqa: TRY004
+            raise RunFolderError(f"Progress journal {self.state_file} lacks a 'done' mapping.")  # noqa: TRY004
         return state
 
     def is_done(self, step: str) -> bool:

@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     from ppl_rl.config import config_error, load_run_config
     from ppl_rl.fileio import atomic_write_json
     from ppl_rl.lifelong.loop import LifelongExperiment
+    from ppl_rl.preflight import check_demos
     from ppl_rl.results import entries_when_learned, load_results
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (path / "results.json").exists():
             raise config_error("run_dir", path, "not a finished run (no results.json)")
         cfg = load_run_config(path)
+        check_demos(cfg)  # the demos the evaluation reads (probe windows), against the env
     target = path / "replay_old_skills.json"
     if target.exists() and not args.get("overwrite_replay", False):
         raise SystemExit(f"{target} exists; pass overwrite_replay=true to replace it")

@@ -105,10 +105,12 @@ class LifelongExperiment:
         return self.strategy
 
     def _demos(self) -> None:
+        episodes = {s: self.cfg.data.pretrain_episodes for s in self.pretrain_skills}
+        episodes.update({s: self.cfg.data.lifelong_episodes for s in self.lifelong_skills})
+        # Also when the journal has them: a run folder moved or copied away from the shared demo
+        # root finds none there, and collects them again (seeded: the same demonstrations).
+        self.data.ensure_demos(episodes)
         if not self.run.is_done("demos"):
-            episodes = {s: self.cfg.data.pretrain_episodes for s in self.pretrain_skills}
-            episodes.update({s: self.cfg.data.lifelong_episodes for s in self.lifelong_skills})
-            self.data.ensure_demos(episodes)
             self.run.mark_done("demos", {"root": str(self.data.root)})
 
     # ------------------------------------------------------------------ the run

@@ -12,7 +12,7 @@ import json
 import logging
 from pathlib import Path
 
-from ppl_rl.config import ADDED_SETTINGS, lifelong_only_keys
+from ppl_rl.config import ADDED_SETTINGS, config_error, lifelong_only_keys
 from ppl_rl.lifelong.strategies import STRATEGIES
 from ppl_rl.rundir import CONFIG_FILE, RunDir, config_diff, flatten_config
 
@@ -46,6 +46,35 @@ def finished_pretraining_at(folder: Path) -> bool:
     return pretraining_finished(RunDir(folder, json.loads(cfg_file.read_text()), resume=True))
 
 
+def check_pretraining_source(source: Path, config: dict) -> None:
+    """Refuses ``pretrain_from=source`` unless it is a run folder with a finished pre-training
+    computed as this run's would be (read only: nothing is created).
+
+    Run before the run folder is created (:func:`~ppl_rl.preflight.preflight`) and again by
+    :func:`copy_pretraining`.
+
+    Raises:
+        ConfigError: one line naming ``pretrain_from`` and what is wrong: no run folder there, a
+            pre-training computed differently (every differing key, ``theirs -> ours``), or one
+            that has not finished.
+    """
+    source = Path(source)
+    cfg_file = source / CONFIG_FILE
+    if not cfg_file.exists():
+        raise config_error("pretrain_from", str(source), f"no run folder there (missing {cfg_file})")
+    try:
+        theirs = json.loads(cfg_file.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise config_error("pretrain_from", str(source), f"{cfg_file} is unreadable ({err})") from None
+    diff = config_diff(pretraining_settings(theirs), pretraining_settings(config), added=ADDED_SETTINGS)
+    if diff:
+        raise config_error("pretrain_from", str(source), "pre-trains differently from this run (key: theirs -> "
+                           f"ours): {'; '.join(diff)}")
+    if not pretraining_finished(RunDir(source, theirs, resume=True)):
+        raise config_error("pretrain_from", str(source), "its pre-training has not finished (no journal step "
+                           "pretrain/train with checkpoints/pretrain_final.pt)")
+
+
 def copy_pretraining(source: Path, run: RunDir, config: dict) -> list[dict]:
     """Takes the finished pre-training of the run folder ``source`` as ``run``'s own.
 
@@ -64,21 +93,13 @@ def copy_pretraining(source: Path, run: RunDir, config: dict) -> list[dict]:
         evaluation cache: they stand for this run's where the policy is the very same.
 
     Raises:
-        FileNotFoundError: ``source`` is not a run folder with a finished pre-training.
-        ValueError: the runs pre-train differently; the message lists the differing keys.
+        ConfigError: ``source`` is not a run folder with a finished pre-training, or the runs
+            pre-train differently (the one-line message lists the differing keys); see
+            :func:`check_pretraining_source`.
+        CheckpointError: the source's checkpoint is damaged (its digest does not match).
     """
-    cfg_file = source / CONFIG_FILE
-    if not cfg_file.exists():
-        raise FileNotFoundError(f"pretrain_from={source}: no run folder there (missing {cfg_file})")
-    theirs = json.loads(cfg_file.read_text())
-    diff = config_diff(pretraining_settings(theirs), pretraining_settings(config), added=ADDED_SETTINGS)
-    if diff:
-        raise ValueError(f"pretrain_from={source} pre-trains differently from this run "
-                         "(key: theirs -> ours):\n  " + "\n  ".join(diff))
-    src = RunDir(source, theirs, resume=True)
-    if not pretraining_finished(src):
-        raise FileNotFoundError(f"pretrain_from={source}: its pre-training has not finished "
-                                "(no journal step pretrain/train with checkpoints/pretrain_final.pt)")
+    check_pretraining_source(source, config)
+    src = RunDir(source, json.loads((source / CONFIG_FILE).read_text()), resume=True)
     ck = src.load_checkpoint("pretrain_final")
     entries = list(src.payload("pretrain/eval").values()) if src.is_done("pretrain/eval") else []
     run.save_checkpoint("pretrain_final", ck)

@@ -209,7 +209,7 @@ def test_robomimic_low_dim_file_imports_state_only_and_trains_a_state_policy(tmp
                        **LAYOUTS["robomimic_low_dim"][1])
     folder = skill_dir(tmp_path / "demos", "robomimic", "lift")
     data, _ = open_demo_folder(folder)
-    assert IMAGE not in data.keys() and FLOW not in data.keys()
+    assert IMAGE not in data.keys(True, True) and FLOW not in data.keys(True, True)
     assert data[STATE].shape == (sum(LOW_DIM_LENGTHS), 3 + 4 + 2 + 10) and data[ACTION].shape[-1] == 7
     assert meta["env"]["image_size"] is None and meta["hdf5"]["image_key"] is None
     assert "text-only query (method=ppl_text)" in meta["flow_source"]

@@ -157,7 +157,7 @@ def test_state_only_folder_round_trips_and_mixing_is_refused(tmp_path):
         w.add_episode(synthetic_episode(1, 3).exclude(IMAGE, FLOW))
         w.finalize({"skill": "s"})
     data, meta = open_demo_folder(path)
-    assert IMAGE not in data.keys() and FLOW not in data.keys() and meta["n_steps"] == 7
+    assert IMAGE not in data.keys(True, True) and FLOW not in data.keys(True, True) and meta["n_steps"] == 7
     assert torch.equal(data[STATE][4:], synthetic_episode(1, 3)[STATE])
 
 
