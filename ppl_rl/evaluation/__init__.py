@@ -1,9 +1,11 @@
-"""Collector-driven evaluation of policies over fixed, seeded initial states, in one process or
-spread over worker processes (:mod:`ppl_rl.evaluation.workers`)."""
+"""Evaluation of policies over fixed, seeded initial states: one engine (lock-step rollouts of a
+batched env; an unbatched env is a batch of one), in one process or spread over worker processes
+that run the same engine (:mod:`ppl_rl.evaluation.workers`)."""
 
 from __future__ import annotations
 
 from ppl_rl.evaluation.evaluate import (
+    Episode,
     EpisodeSeeder,
     EvalResult,
     episode_seeds,
@@ -21,6 +23,7 @@ from ppl_rl.evaluation.workers import (
 )
 
 __all__ = [
+    "Episode",
     "EpisodeSeeder",
     "EvalResult",
     "EvalWorkers",

@@ -1,23 +1,29 @@
-"""Collector-driven evaluation over a fixed, seeded set of initial states.
+"""Evaluation over a fixed, seeded set of initial states: the one evaluation engine.
 
 Episode ``e`` of skill ``j`` always starts from the initial state drawn by the env after
 ``env.set_seed(episode_seeds(seed, j, n)[e])``, whatever the policy, the method or the order of
 evaluation, so every entry of a success matrix is measured on the same initial states.
 
-How it runs: one :class:`torchrl.collectors.Collector` over the env wrapped with
-:class:`EpisodeSeeder`, a TorchRL transform that re-seeds the env before every reset and stamps
-the episode's seed into every step (:data:`ppl_rl.keys.EPISODE_SEED`); torch's global generator is
-seeded with the same seed before the episode's first action, for stochastic policies such as
-diffusion samplers. The collector yields complete
-trajectories (``trajs_per_batch``), and each is matched to its initial state through that stamp,
-not through the order of resets. One collector for all episodes avoids rebuilding one per episode.
+How it runs (:func:`evaluate_policy`): lock-step TorchRL rollouts of ``N`` episodes at a time,
+``N`` being the env's batch size (an env of batch size ``[]`` is a batch of one). The env is
+wrapped with :class:`EpisodeSeeder`, a TorchRL transform that seeds each element before the
+round's reset and stamps the element's episode seed into every step
+(:data:`ppl_rl.keys.EPISODE_SEED`), and a ``StepCounter`` (:data:`ppl_rl.keys.EPISODE_STEP`):
+with both, a sampling policy (:class:`~ppl_rl.modules.actor.DiffusionChunkPlanner`) draws each
+episode's noise from that episode's own stream, so an episode's success and actions do not depend
+on the episodes beside it (any ``N``, any worker process: :mod:`ppl_rl.evaluation.workers` runs
+this same engine on each part). torch's global generator is also seeded with the round's first
+episode seed before its first action, for other stochastic policies.
+
+Why not a :class:`torchrl.collectors.Collector`: it resets finished elements at once and so starts
+episodes past the fixed list, and collects in frames, not episodes; a rollout runs exactly the
+seeded episodes, a finished element is no longer stepped (TorchRL's partial steps,
+``break_when_all_done``).
 """
 
 from __future__ import annotations
 
-import collections
 import hashlib
-import itertools
 import math
 import os
 import time
@@ -29,7 +35,6 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
 from torchrl.data import Unbounded
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -40,6 +45,7 @@ from ppl_rl.evaluation.video import write_video
 from ppl_rl.seeds import EVAL_STREAM
 
 __all__ = [
+    "Episode",
     "EpisodeSeeder",
     "EvalResult",
     "episode_seeds",
@@ -121,13 +127,15 @@ def episode_seeds(seed: int, skill: int | str, n_episodes: int) -> list[int]:
 
 
 class EpisodeSeeder(Transform):
-    """Re-seeds the env before each reset from a fixed list of seeds, and stamps the seed.
+    """Re-seeds the env before each reset from a fixed list of seeds, and stamps the seeds.
 
-    Before the ``i``-th reset it calls ``set_seed(seeds[i])`` on the env it wraps, so the reset
-    draws the ``i``-th fixed initial state. Resets past the end of the list reuse the list
-    cyclically (a collector may start one more episode than it needs; such episodes are
-    discarded). The seed is written to :data:`ppl_rl.keys.EPISODE_SEED` (int64 ``[1]``) at reset
-    and on every step, so each collected trajectory names its initial state.
+    Before each reset of an env of batch size ``[]`` it calls ``set_seed(seeds[i])`` (the
+    ``i``-th reset), so the reset draws the ``i``-th fixed initial state. Over a batched env of
+    batch size ``[N]`` (a base env with ``set_seeds``, e.g. :class:`~ppl_rl.envs.SkillBatchEnv`),
+    reset ``i`` seeds element ``j`` with ``seeds[i * N + j]``. Resets past the end of the list reuse
+    it cyclically. The seeds are written to :data:`ppl_rl.keys.EPISODE_SEED` (int64 ``[*B, 1]``) at
+    reset and on every step, so every step names its episode's initial state (and, with the step
+    count, the draw of its noise stream: :class:`~ppl_rl.modules.actor.DiffusionChunkPlanner`).
 
     Args:
         seeds: the seeds, one per episode.
@@ -145,27 +153,36 @@ class EpisodeSeeder(Transform):
             raise ValueError("EpisodeSeeder needs at least one seed.")
         self.seeds = [int(s) for s in seeds]
         self.n_resets = 0
-        self._current: int | None = None
+        self._current: torch.Tensor | None = None
 
     def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
-        # Runs before the wrapped env's own reset (TransformedEnv._reset), so the new seed
-        # governs the initial state drawn by that reset.
-        seed = self.seeds[self.n_resets % len(self.seeds)]
+        # Runs before the wrapped env's own reset (TransformedEnv._reset), so the new seeds
+        # govern the initial states drawn by that reset.
         parent = self.parent
         if parent is None:
             raise RuntimeError("EpisodeSeeder must be used inside a TransformedEnv.")
-        parent.set_seed(seed)
-        self._current = seed
+        if tensordict is not None and "_reset" in tensordict.keys() and not bool(tensordict.get("_reset").all()):
+            raise NotImplementedError("EpisodeSeeder seeds whole resets: every element resets together.")
+        n = int(math.prod(parent.batch_size))
+        seeds = [self.seeds[(self.n_resets * n + j) % len(self.seeds)] for j in range(n)]
+        if parent.batch_size:
+            base = parent
+            while not hasattr(base, "set_seeds") and hasattr(base, "base_env"):
+                base = base.base_env
+            if not hasattr(base, "set_seeds"):
+                raise TypeError(f"EpisodeSeeder over a batched env needs a base env with set_seeds(); got "
+                                f"{type(base).__name__}.")
+            base.set_seeds(seeds)
+        else:
+            parent.set_seed(seeds[0])
+        self._current = torch.tensor(seeds, dtype=torch.int64).reshape(*parent.batch_size, 1)
         self.n_resets += 1
         return tensordict
 
     def _stamp(self, td: TensorDictBase) -> TensorDictBase:
         if self._current is None:
             raise RuntimeError("EpisodeSeeder: step before the first reset.")
-        td.set(
-            keys.EPISODE_SEED,
-            torch.full((*td.batch_size, 1), self._current, dtype=torch.int64, device=td.device),
-        )
+        td.set(keys.EPISODE_SEED, self._current.to(td.device).expand(*td.batch_size, 1).clone())
         return td
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -179,6 +196,17 @@ class EpisodeSeeder(Transform):
             shape=(*observation_spec.shape, 1), dtype=torch.int64, device=observation_spec.device
         )
         return observation_spec
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One evaluated episode: its seed (initial state), success, length, action digest, video."""
+
+    seed: int
+    success: bool
+    length: int
+    action_digest: str
+    video: str | None = None
 
 
 @dataclass
@@ -209,6 +237,25 @@ class EvalResult:
     videos: list[str] = field(default_factory=list)
     action_digests: list[str] = field(default_factory=list)
 
+    @classmethod
+    def from_episodes(cls, episodes: Sequence[Episode], wall_time_s: float) -> EvalResult:
+        """The result of ``episodes`` (in episode order; the one place a result is built)."""
+        if not episodes:
+            raise ValueError("EvalResult.from_episodes needs at least one episode.")
+        successes = [bool(e.success) for e in episodes]
+        n, k = len(successes), int(sum(successes))
+        lo, hi = wilson_interval(k, n)
+        return cls(success_rate=k / n, ci_low=lo, ci_high=hi, n=n, successes=successes,
+                   episode_lengths=[int(e.length) for e in episodes], seeds=[int(e.seed) for e in episodes],
+                   wall_time_s=wall_time_s, videos=[e.video for e in episodes if e.video is not None],
+                   action_digests=[e.action_digest for e in episodes])
+
+    def episodes(self) -> list[Episode]:
+        """The result's episodes (videos belong to the first ``len(videos)`` episodes)."""
+        videos = list(self.videos) + [None] * (self.n - len(self.videos))
+        return [Episode(s, ok, length, d, v) for s, ok, length, d, v in
+                zip(self.seeds, self.successes, self.episode_lengths, self.action_digests, videos)]
+
     @property
     def episodes_per_s(self) -> float:
         return self.n / self.wall_time_s if self.wall_time_s > 0 else float("inf")
@@ -223,19 +270,18 @@ class EvalResult:
 
 
 class _EpisodeSeededPolicy:
-    """Seeds torch's global generator with the episode's seed before its first action.
+    """Seeds torch's global generator with the episode seed (row 0's) before a round's first action.
 
-    Stochastic policies (diffusion samplers) then act the same on an initial state whatever ran
-    before. Done at the first policy call of an episode (``is_init``) rather than at reset,
-    because the collector may call the policy once between a reset and the first real step
-    (to probe its outputs), which would shift the random stream.
+    Stochastic policies that draw from it then act the same on an initial state whatever ran
+    before (one episode at a time). Done at the first policy call of a round (``IS_INIT``), after
+    the reset.
     """
 
     def __init__(self, policy: Policy) -> None:
         self.policy = policy
 
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        if bool(td.get("is_init").any()):
+        if bool(td.get(keys.IS_INIT).all()):
             torch.manual_seed(int(td.get(keys.EPISODE_SEED).reshape(-1)[0]))
         return self.policy(td)
 
@@ -244,31 +290,80 @@ def _has_key(spec, key) -> bool:
     return key in spec.keys(True, True)
 
 
-def _wrap_env(env: EnvBase, seeds: Sequence[int], max_steps: int | None) -> TransformedEnv:
-    transforms: list[Transform] = [EpisodeSeeder(seeds)]
-    # Policies with internal state (the diffusion actor's action queue) reset it on "is_init";
-    # without an InitTracker one episode's queue would leak into the next.
-    if not _has_key(env.observation_spec, "is_init"):
-        transforms.append(InitTracker())
-    if max_steps is not None:
-        if max_steps <= 0:
-            raise ValueError(f"max_steps must be > 0, got {max_steps}.")
-        transforms.append(StepCounter(max_steps=max_steps, step_count_key="eval_step_count"))
-    # auto_unwrap=False: never move the caller's own transforms into this wrapper (their
-    # container would then point at it once evaluation is over).
-    return TransformedEnv(env, Compose(*transforms), auto_unwrap=False)
-
-
 def _actions_digest(actions: torch.Tensor) -> str:
     return hashlib.sha256(actions.detach().to(torch.float32).contiguous().numpy().tobytes()).hexdigest()
 
 
-def _split_trajectories(batch: TensorDictBase) -> list[TensorDictBase]:
-    # traj_format="cat": trajectories are contiguous along time, delimited by traj_ids.
-    ids = batch.get(("collector", "traj_ids"))
-    change = torch.nonzero(ids[1:] != ids[:-1]).flatten() + 1
-    bounds = [0, *change.tolist(), ids.shape[0]]
-    return [batch[a:b] for a, b in itertools.pairwise(bounds)]
+def _horizon(env: EnvBase) -> int | None:
+    base = env
+    while not hasattr(base, "skill") and hasattr(base, "base_env"):
+        base = base.base_env
+    return getattr(getattr(base, "skill", None), "horizon", None)
+
+
+def _check_env(env: EnvBase, n_video: int) -> None:
+    if len(env.batch_size) > 1:
+        raise TypeError(f"evaluation needs an env of batch size [] or [N], got {tuple(env.batch_size)}.")
+    if not _has_key(env.full_observation_spec, keys.SUCCESS) and not _has_key(env.full_done_spec, keys.SUCCESS):
+        raise ValueError(f"The env has no '{keys.SUCCESS}' entry in its specs; observation keys: "
+                         f"{list(env.observation_spec.keys(True, True))}.")
+    if n_video and not _has_key(env.observation_spec, keys.IMAGE):
+        raise ValueError(f"n_video > 0 needs {keys.IMAGE} in the env's observations (render=True).")
+
+
+def _rounds(seeds: list[int], n_envs: int) -> list[list[int]]:
+    """``seeds`` in rounds of ``n_envs``; the last round repeats its last seed in unused elements."""
+    rounds = [seeds[i:i + n_envs] for i in range(0, len(seeds), n_envs)]
+    return [r + [r[-1]] * (n_envs - len(r)) for r in rounds]
+
+
+def _run_episodes(policy: Policy, env: EnvBase, seeds: list[int], max_steps: int | None, video_dir, n_video: int,
+                  skill, progress: bool, video_fps: int, desc: str | None, first: int) -> list[Episode]:
+    """The engine: ``seeds`` run in lock-step rounds of the env's batch size (``[]``: one at a time)."""
+    batched = bool(env.batch_size)
+    n_envs = env.batch_size[0] if batched else 1
+    steps = max_steps or _horizon(env) or _UNBOUNDED_STEPS
+    rounds = _rounds(seeds, n_envs)
+    transforms: list[Transform] = [EpisodeSeeder([s for r in rounds for s in r]),
+                                   StepCounter(step_count_key=keys.EPISODE_STEP)]
+    # The rollout actor re-plans on IS_INIT (TorchRL's MultiStepActorWrapper needs it).
+    if not _has_key(env.observation_spec, keys.IS_INIT):
+        transforms.append(InitTracker())
+    # auto_unwrap=False: never move the caller's own transforms into this wrapper (their
+    # container would then point at it once evaluation is over).
+    env = TransformedEnv(env, Compose(*transforms), auto_unwrap=False)
+    seeded = _EpisodeSeededPolicy(policy)
+    episodes: list[Episode] = []
+    bar = tqdm(total=len(seeds), desc=desc or f"eval {skill}", disable=not progress, leave=False)
+    try:
+        for r, run in enumerate(rounds):
+            if batched:
+                td = env.rollout(steps, seeded, break_when_any_done=False, break_when_all_done=True)
+            else:
+                td = env.rollout(steps, seeded, break_when_any_done=True).unsqueeze(0)
+            done = td.get(("next", keys.DONE)).reshape(n_envs, td.shape[1])
+            success = td.get(("next", keys.SUCCESS)).reshape(n_envs, td.shape[1])
+            real = min(n_envs, len(seeds) - r * n_envs)  # the last round's padding is discarded
+            for i, s in enumerate(run[:real]):
+                e = first + r * n_envs + i  # the episode's index in the whole list (video names)
+                length = int(done[i].int().argmax()) + 1 if bool(done[i].any()) else td.shape[1]
+                ok = bool(success[i, :length].any())
+                video = None
+                if e < n_video:
+                    frames = torch.cat([td[i, :length].get(keys.IMAGE),
+                                        td[i, length - 1:length].get(("next", keys.IMAGE))], dim=0)
+                    name = f"{skill}_ep{e:03d}_seed{s}_{'ok' if ok else 'fail'}.mp4"
+                    video = str(write_video(frames, Path(video_dir) / name, fps=video_fps))
+                episodes.append(Episode(s, ok, length, _actions_digest(td[i, :length].get(keys.ACTION)), video))
+            bar.update(real)
+    finally:
+        bar.close()
+    return episodes
+
+
+#: Step cap of an episode when neither ``max_steps`` nor the env's skill gives one: the env's own
+#: done flags end it.
+_UNBOUNDED_STEPS = 1_000_000
 
 
 def evaluate_policy(
@@ -280,7 +375,6 @@ def evaluate_policy(
     video_dir: str | os.PathLike | None = None,
     n_video: int = 0,
     skill: int | str = 0,
-    frames_per_batch: int = 64,
     progress: bool = True,
     video_fps: int = 20,
     desc: str | None = None,
@@ -291,20 +385,20 @@ def evaluate_policy(
     Args:
         policy: ``td -> td`` writing :data:`ppl_rl.keys.ACTION` (a TensorDictModule, a
             ``TensorDictSequential``, the scripted expert...). Run under
-            ``ExplorationType.DETERMINISTIC`` and, if it is an ``nn.Module``, in eval mode (its
-            training flag is restored afterwards).
+            ``ExplorationType.DETERMINISTIC`` and ``torch.no_grad``, and, if it is an ``nn.Module``,
+            in eval mode (its training flag is restored afterwards).
         env_fn: a callable building the env (a fresh one is built and closed), or an env
             instance (reused and left open; its generator is left seeded by the last episode).
-            An env instance of batch size ``[N]`` over a
-            :class:`~ppl_rl.envs.TabletopBatchEnv` runs N episodes at a time (same seeds, same
-            per-episode sampling noise, same results as one at a time).
+            An env of batch size ``[N]`` (a :class:`~ppl_rl.envs.SkillBatchEnv`, or any base env
+            with ``set_seeds``) runs N episodes at a time (same seeds, same per-episode sampling
+            noise, same results as one at a time); an env of batch size ``[]`` runs one at a time.
         n_episodes: number of episodes (initial states).
         seed: evaluation seed; episode ``e`` uses ``episode_seeds(seed, skill, n)[e]``.
-        max_steps: cap on control steps per episode (``None``: the env's own horizon).
+        max_steps: cap on control steps per episode (``None``: the env's skill horizon, else the
+            env's own done flags).
         video_dir: where to write videos (``<video_dir>/<skill>_ep<e>_seed<s>_<ok|fail>.mp4``).
         n_video: how many of the first episodes to write (needs :data:`ppl_rl.keys.IMAGE`).
         skill: the skill's index or name, for the seeds (and video names).
-        frames_per_batch: the collector's internal polling granularity.
         progress: show a tqdm bar over episodes.
         video_fps: frames per second of the videos.
         desc: progress-bar label.
@@ -332,208 +426,37 @@ def evaluate_policy(
         raise ValueError(f"n_video must lie in [0, n_episodes={n_episodes}], got {n_video}.")
     if n_video and video_dir is None:
         raise ValueError("n_video > 0 needs a video_dir.")
+    if max_steps is not None and max_steps <= 0:
+        raise ValueError(f"max_steps must be > 0, got {max_steps}.")
     episodes = range(n_episodes) if episodes is None else episodes
     if not (isinstance(episodes, range) and episodes.step == 1
             and 0 <= episodes.start < episodes.stop <= n_episodes):
         raise ValueError(f"episodes must be a non-empty range with step 1 inside [0, {n_episodes}), "
                          f"got {episodes!r}.")
-    first = episodes.start
-    seeds = episode_seeds(seed, skill, episodes.stop)[first:]
-    n = len(seeds)
+    seeds = episode_seeds(seed, skill, episodes.stop)[episodes.start:]
     own_env = not isinstance(env_fn, EnvBase)
-    if not own_env and env_fn.batch_size:
-        return _evaluate_batched(policy, env_fn, seeds, max_steps=max_steps, video_dir=video_dir, n_video=n_video,
-                                 skill=skill, progress=progress, video_fps=video_fps, desc=desc, first=first)
-    base_env = env_fn() if own_env else env_fn
-    if not isinstance(base_env, EnvBase):
-        raise TypeError(f"env_fn must build a torchrl EnvBase, got {type(base_env).__name__}.")
-    try:
-        if not _has_key(base_env.full_observation_spec, keys.SUCCESS) and not _has_key(
-            base_env.full_done_spec, keys.SUCCESS
-        ):
-            raise ValueError(
-                f"The env has no '{keys.SUCCESS}' entry in its specs; observation keys: "
-                f"{list(base_env.observation_spec.keys(True, True))}."
-            )
-        if n_video and not _has_key(base_env.observation_spec, keys.IMAGE):
-            raise ValueError(f"n_video > 0 needs {keys.IMAGE} in the env's observations (render=True).")
-        env = _wrap_env(base_env, seeds, max_steps)
-    except BaseException:
-        if own_env:
-            base_env.close()
-        raise
-
-    # Trajectories per seed; a list so that a (vanishingly unlikely) repeated seed still gets
-    # as many episodes as it appears in ``seeds``.
-    needed = collections.Counter(seeds)
-    by_seed: dict[int, list[TensorDictBase]] = collections.defaultdict(list)
-    n_done = 0
+    env = env_fn() if own_env else env_fn
+    if not isinstance(env, EnvBase):
+        raise TypeError(f"env_fn must build a torchrl EnvBase, got {type(env).__name__}.")
     was_training = policy.training if isinstance(policy, torch.nn.Module) else None
-    if was_training:
-        policy.eval()
-    t0 = time.perf_counter()
-    bar = tqdm(total=n, desc=desc or f"eval {skill}", disable=not progress, leave=False)
-    collector = None
-    # fork_rng: torch's global generator is re-seeded per episode; the caller's RNG state
-    # (training) must come out of evaluation untouched.
-    with (
-        torch.random.fork_rng(devices=[]),
-        torch.no_grad(),
-        set_exploration_type(ExplorationType.DETERMINISTIC),
-    ):
-        try:
-            collector = Collector(
-                env,
-                _EpisodeSeededPolicy(policy),
-                frames_per_batch=frames_per_batch,
-                total_frames=-1,
-                trajs_per_batch=1,
-                traj_format="cat",
-                exploration_type=ExplorationType.DETERMINISTIC,
-                reset_at_each_iter=False,
-                trust_policy=True,
-            )
-            # One trajectory per yield: with a single env, trajectories complete in the order of
-            # their resets; each is keyed by its stamped seed, so order does not matter anyway.
-            for batch in collector:
-                for traj in _split_trajectories(batch):
-                    s = int(traj[0].get(keys.EPISODE_SEED).item())
-                    if len(by_seed[s]) < needed[s]:
-                        by_seed[s].append(traj)
-                        n_done += 1
-                        bar.update(1)
-                if n_done >= n:
-                    break
-        finally:
-            bar.close()
-            if collector is not None:
-                collector.shutdown(close_env=False)
-            if own_env:
-                base_env.close()
-            if was_training:
-                policy.train()
-    wall = time.perf_counter() - t0
-
-    successes: list[bool] = []
-    lengths: list[int] = []
-    videos: list[str] = []
-    digests: list[str] = []
-    for e, s in enumerate(seeds, start=first):
-        traj = by_seed[s].pop(0)
-        ok = bool(traj.get(("next", keys.SUCCESS)).any())
-        successes.append(ok)
-        lengths.append(int(traj.shape[0]))
-        digests.append(_actions_digest(traj.get(keys.ACTION)))
-        if e < n_video:
-            frames = torch.cat([traj.get(keys.IMAGE), traj.get(("next", keys.IMAGE))[-1:]], dim=0)
-            name = f"{skill}_ep{e:03d}_seed{s}_{'ok' if ok else 'fail'}.mp4"
-            videos.append(str(write_video(frames, Path(video_dir) / name, fps=video_fps)))
-    k = int(sum(successes))
-    lo, hi = wilson_interval(k, n)
-    return EvalResult(
-        success_rate=k / n,
-        ci_low=lo,
-        ci_high=hi,
-        n=n,
-        successes=successes,
-        episode_lengths=lengths,
-        seeds=seeds,
-        wall_time_s=wall,
-        videos=videos,
-        action_digests=digests,
-    )
-
-
-def _batched_base(env: EnvBase):
-    base = env
-    while not hasattr(base, "set_seeds") and hasattr(base, "base_env"):
-        base = base.base_env
-    if not hasattr(base, "set_seeds") or len(env.batch_size) != 1:
-        raise TypeError(
-            f"batched evaluation needs an env of batch size [N] over a base env with set_seeds() "
-            f"(ppl_rl.envs.TabletopBatchEnv); got {type(base).__name__} with batch size {tuple(env.batch_size)}."
-        )
-    return base
-
-
-def _set_episode_seeds(policy: Policy, seeds: Sequence[int]) -> None:
-    # Every sub-module that samples (the diffusion actor) gets one generator per batch row.
-    modules = policy.modules() if isinstance(policy, torch.nn.Module) else [policy]
-    for m in modules:
-        if hasattr(m, "set_episode_seeds"):
-            m.set_episode_seeds(seeds)
-
-
-def _evaluate_batched(policy: Policy, env: EnvBase, seeds: list[int], max_steps: int | None, video_dir, n_video: int,
-                      skill, progress: bool, video_fps: int, desc: str | None, first: int = 0) -> EvalResult:
-    """:func:`evaluate_policy` over an env of batch size ``[N]``: N episodes at a time, in lock step.
-
-    Round ``r`` seeds element ``i`` with ``seeds[r * N + i]`` (the last round repeats its last
-    seed in unused elements, whose episodes are discarded) and rolls out with TorchRL's partial
-    steps (``break_when_all_done``): a finished element is no longer stepped. Each element's
-    sampling noise comes from its own generator seeded with its episode seed, the same stream a
-    one-at-a-time evaluation seeds, so an episode does not depend on which episodes run beside it.
-
-    Why not a :class:`~torchrl.collectors.Collector`: it resets finished elements at once and so
-    starts episodes past the fixed list; the lock-step rollout runs exactly the seeded ones.
-    """
-    base = _batched_base(env)
-    n_envs = env.batch_size[0]
-    horizon = getattr(getattr(base, "skill", None), "horizon", None)
-    steps = max_steps or horizon
-    if steps is None:
-        raise ValueError("batched evaluation needs max_steps when the env has no skill horizon.")
-    if max_steps is not None and max_steps <= 0:
-        raise ValueError(f"max_steps must be > 0, got {max_steps}.")
-    if not _has_key(env.full_observation_spec, keys.SUCCESS):
-        raise ValueError(f"The env has no '{keys.SUCCESS}' entry in its observation spec.")
-    if n_video and not _has_key(env.observation_spec, keys.IMAGE):
-        raise ValueError(f"n_video > 0 needs {keys.IMAGE} in the env's observations (render=True).")
-    if not _has_key(env.observation_spec, "is_init"):
-        env = TransformedEnv(env, InitTracker(), auto_unwrap=False)
-    was_training = policy.training if isinstance(policy, torch.nn.Module) else None
-    if was_training:
-        policy.eval()
-    successes: list[bool] = []
-    lengths: list[int] = []
-    videos: list[str] = []
-    digests: list[str] = []
-    t0 = time.perf_counter()
-    bar = tqdm(total=len(seeds), desc=desc or f"eval {skill}", disable=not progress, leave=False)
     try:
+        _check_env(env, n_video)
+        if was_training:
+            policy.eval()
+        t0 = time.perf_counter()
+        # fork_rng: torch's global generator is re-seeded per round; the caller's RNG state
+        # (training) must come out of evaluation untouched.
         with (torch.random.fork_rng(devices=[]), torch.no_grad(),
               set_exploration_type(ExplorationType.DETERMINISTIC)):
-            for start in range(0, len(seeds), n_envs):
-                chunk = seeds[start:start + n_envs]
-                run = chunk + [chunk[-1]] * (n_envs - len(chunk))
-                base.set_seeds(run)
-                _set_episode_seeds(policy, run)
-                td = env.rollout(steps, policy, break_when_any_done=False, break_when_all_done=True)
-                done = td.get(("next", keys.DONE)).reshape(n_envs, td.shape[1])
-                ok = td.get(("next", keys.SUCCESS)).reshape(n_envs, td.shape[1]).any(-1)
-                for i, s in enumerate(chunk):
-                    e = first + start + i  # the episode's index in the whole list (video names)
-                    length = int(done[i].int().argmax()) + 1 if bool(done[i].any()) else td.shape[1]
-                    successes.append(bool(ok[i]))
-                    lengths.append(length)
-                    digests.append(_actions_digest(td[i, :length].get(keys.ACTION)))
-                    if e < n_video:
-                        frames = torch.cat([td[i, :length].get(keys.IMAGE), td[i, length - 1:length].get(
-                            ("next", keys.IMAGE))], dim=0)
-                        name = f"{skill}_ep{e:03d}_seed{s}_{'ok' if successes[-1] else 'fail'}.mp4"
-                        videos.append(str(write_video(frames, Path(video_dir) / name, fps=video_fps)))
-                bar.update(len(chunk))
+            done = _run_episodes(policy, env, seeds, max_steps=max_steps, video_dir=video_dir, n_video=n_video,
+                                 skill=skill, progress=progress, video_fps=video_fps, desc=desc,
+                                 first=episodes.start)
+        return EvalResult.from_episodes(done, time.perf_counter() - t0)
     finally:
-        bar.close()
         if was_training:
             policy.train()
-        _set_episode_seeds(policy, None)
-    wall = time.perf_counter() - t0
-    k = int(sum(successes))
-    lo, hi = wilson_interval(k, len(seeds))
-    return EvalResult(success_rate=k / len(seeds), ci_low=lo, ci_high=hi, n=len(seeds), successes=successes,
-                      episode_lengths=lengths, seeds=seeds, wall_time_s=wall, videos=videos,
-                      action_digests=digests)
+        if own_env:
+            env.close()
 
 
 def evaluate_skills(

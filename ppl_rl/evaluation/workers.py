@@ -4,8 +4,9 @@ Episode ``e`` of an evaluation starts from its own seeded initial state and draw
 noise from a generator seeded with its episode seed (:func:`~ppl_rl.evaluation.evaluate_policy`),
 so its success, length and actions depend neither on the episodes beside it nor on the process
 that runs it. :func:`evaluate_policy_parallel` splits the episode list into contiguous parts, runs
-each part in a worker process (``evaluate_policy(..., episodes=part)`` over that worker's own
-batched env) and puts the parts' results end to end.
+each part in a worker process through the same engine (``evaluate_policy(..., episodes=part)``
+over that worker's own batched env) and puts the parts' episodes end to end
+(:meth:`~ppl_rl.evaluation.EvalResult.from_episodes`).
 
 What travels to a worker, per part: the policy, pickled once per evaluation (a few MB for the
 default profile), with every :class:`~ppl_rl.modules.text.TextEmbedding` in it replaced by a
@@ -52,7 +53,7 @@ from torch import nn
 from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
-from ppl_rl.evaluation.evaluate import EvalResult, Policy, evaluate_policy, wilson_interval
+from ppl_rl.evaluation.evaluate import EvalResult, Policy, evaluate_policy
 
 __all__ = [
     "EvalWorkers",
@@ -430,12 +431,4 @@ def evaluate_policy_parallel(
 
 def _assemble(parts: Sequence[EvalResult], wall: float) -> EvalResult:
     """The parts' results end to end, as one evaluation of all their episodes."""
-    def cat(name: str) -> list:
-        return [x for r in parts for x in getattr(r, name)]
-
-    successes = cat("successes")
-    n, k = len(successes), int(sum(successes))
-    lo, hi = wilson_interval(k, n)
-    return EvalResult(success_rate=k / n, ci_low=lo, ci_high=hi, n=n, successes=successes,
-                      episode_lengths=cat("episode_lengths"), seeds=cat("seeds"), wall_time_s=wall,
-                      videos=cat("videos"), action_digests=cat("action_digests"))
+    return EvalResult.from_episodes([e for r in parts for e in r.episodes()], wall)

@@ -559,7 +559,9 @@ class ChunkDiffusionActor(MultiStepActorWrapper):
     action queue lives in the TensorDict (the chunk under :data:`~ppl_rl.keys.ACTION_CHUNK`, the
     actions taken from it under the wrapper's ``"counter"``), not in the module, so one actor
     serves any number of envs and batch sizes. Writes :data:`~ppl_rl.keys.ACTION` ``[*B, A]``.
-    The planner (with its optional prompt module) runs only on the rows that re-plan.
+    The planner (with its optional prompt module) runs only on the rows that re-plan. A step without
+    ``IS_INIT`` is a first step when it carries no queue yet (a batch of demo windows, an env without
+    ``InitTracker``).
 
     Args: those of :class:`DiffusionChunkPlanner`.
 
@@ -595,6 +597,12 @@ class ChunkDiffusionActor(MultiStepActorWrapper):
         return self.actor
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if IS_INIT not in tensordict.keys():
+            # No InitTracker (a batch of demo windows, a bare env): a step that carries no queue
+            # yet is a first step; one that carries the queue goes on with it.
+            first = self.counter_key not in tensordict.keys()
+            tensordict.set(IS_INIT, torch.full((*tensordict.batch_size, 1), first, dtype=torch.bool,
+                                               device=tensordict.device))
         if tensordict.batch_dims:
             return super().forward(tensordict)
         # The wrapper selects the re-planning rows with a mask over the batch dimensions, which

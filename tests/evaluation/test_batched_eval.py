@@ -30,7 +30,7 @@ def _run(cfg, make_policy, n_envs, episodes=20):
 
 def test_same_episodes_at_any_batch_size(ppl_policy):
     cfg, make_policy = ppl_policy
-    one = _run(cfg, make_policy, None)  # one at a time, through the collector
+    one = _run(cfg, make_policy, None)  # one at a time (an unbatched env: a batch of one)
     assert len(set(one.action_digests)) == 20  # the episodes differ from each other
     for n_envs in (1, 20, 7):  # 7: the last round is padded with a repeated seed
         batched = _run(cfg, make_policy, n_envs)

@@ -1,4 +1,4 @@
-"""Collector-driven evaluation on a tiny fake env whose success depends on the action."""
+"""The evaluation engine on a tiny fake env whose success depends on the action."""
 
 from __future__ import annotations
 
@@ -114,7 +114,7 @@ def test_stochastic_policy_is_deterministic_per_episode_and_leaves_rng():
     assert c.successes == a.successes[:6]
 
 
-def test_collector_matches_plain_rollouts():
+def test_engine_matches_plain_rollouts():
     # Reference: env.rollout per episode after seeding env and torch with the episode seed.
     seeds = episode_seeds(5, 0, 10)
     env = TransformedEnv(ReachEnv(horizon=4), InitTracker())
@@ -234,3 +234,18 @@ def test_transformed_env_is_not_unwrapped_or_modified():
     assert all(t.container is user_env for t in user_env.transform)
     td = user_env.rollout(3, expert_policy)
     assert "step_count" in td
+
+
+def test_eval_result_from_episodes_is_the_one_builder():
+    from ppl_rl.evaluation import Episode
+    from ppl_rl.evaluation.workers import _assemble
+
+    res = evaluate_policy(right_only_policy, ReachEnv, 6, seed=3, progress=False)
+    assert EvalResult.from_episodes(res.episodes(), res.wall_time_s) == res
+    parts = [evaluate_policy(right_only_policy, ReachEnv, 6, seed=3, progress=False, episodes=r)
+             for r in (range(0, 2), range(2, 6))]
+    whole = _assemble(parts, res.wall_time_s)
+    assert whole == res
+    assert EvalResult.from_episodes([Episode(1, True, 3, "d", "v.mp4"), Episode(2, False, 4, "e")], 1.0).videos == [
+        "v.mp4"]
+
