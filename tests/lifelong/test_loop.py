@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from ppl_rl.config import load_config
+from ppl_rl.config import ConfigError, load_config
 from ppl_rl.lifelong.loop import LifelongExperiment
 from ppl_rl.results import load_results, validate_results
 
@@ -162,7 +162,7 @@ def test_pretraining_of_another_kind_is_not_copied(ppl_results, workdir, overrid
     with pytest.raises(ValueError, match=f"pre-trains differently(.|\n)*{key}"):
         _run(cfg, stop_after="pretrain")
     cfg = load_config([*SMOKE, f"pretrain_from={workdir / 'nowhere'}", f"run_dir={workdir / 'refused_missing'}"])
-    with pytest.raises(FileNotFoundError, match="nowhere"):
+    with pytest.raises(ConfigError, match="pretrain_from=.*nowhere: no run folder there"):
         _run(cfg, stop_after="pretrain")
 
 
