@@ -79,7 +79,7 @@ def test_failing_expert_raises_and_writes_nothing(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="succeeded in 0/2 attempts"):
         _collect(tmp_path, episodes=1, max_attempts_factor=2)
     assert not skill_dir(tmp_path, "tabletop", SKILL).exists()
-    assert list((tmp_path / "tabletop").iterdir()) == []  # no temp folder left behind
+    assert not (tmp_path / "tabletop").exists()  # no temp folder left behind, nor the suite folder it needed
 
 
 def test_refuses_non_empty_folder_before_collecting(tmp_path, monkeypatch):
