@@ -2,11 +2,11 @@
 
 Prints:
   * episodes/s of :func:`ppl_rl.evaluation.evaluate_policy` over ``--episodes`` seeded episodes,
-    one at a time (one ``TabletopEnv``, TorchRL collector) and batched (``TabletopBatchEnv`` of
+    one at a time (one ``TabletopEnv``, a batch of one) and batched (``SkillBatchEnv`` of
     ``--n-envs`` simulators, one policy call per chunk for all of them), with their ratio, and
     whether every episode's success and action digest agree between the two;
   * env steps/s with 64 px rendering and random actions: ``TabletopEnv.rollout``, TorchRL's
-    ``SerialEnv`` of N ``TabletopEnv`` and ``TabletopBatchEnv`` (steps of all elements counted),
+    ``SerialEnv`` of N ``TabletopEnv`` and ``SkillBatchEnv`` (steps of all elements counted),
     per core used (``torch.get_num_threads()``).
 
 The policies are the default profile's PPL policy (4 layers, width 128, text-flow prompt query:
@@ -65,7 +65,7 @@ def _env_rates(skill: str, n_envs: int, steps: int) -> dict[str, tuple[float, fl
     out[f"SerialEnv x{n_envs}"] = _timed_rollout(serial, max(steps // n_envs, 10))
     serial.close()
     batch = make_env(skill=skill, image_size=64, n_envs=n_envs)
-    out[f"TabletopBatchEnv x{n_envs}"] = _timed_rollout(batch, max(steps // n_envs, 10))
+    out[f"SkillBatchEnv x{n_envs}"] = _timed_rollout(batch, max(steps // n_envs, 10))
     batch.close()
     return out
 

@@ -51,7 +51,7 @@ def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_f
         with_flow: add the flow transform (needed by the text-flow prompt query).
         render: render images (required for flow).
         n_envs: ``None`` for one episode at a time; an int for a batch of that many simulators
-            (:class:`~ppl_rl.envs.TabletopBatchEnv`, batched evaluation).
+            (:class:`~ppl_rl.envs.SkillBatchEnv`, batched evaluation).
     """
     from ppl_rl.envs import make_env
     from ppl_rl.modules.flow import OpticalFlowTransform

@@ -1,5 +1,7 @@
-"""The embedded MuJoCo skill suite: scene, skills, scripted experts and the TorchRL env; the
-Meta-World suite (``ppl_rl.envs.metaworld``, an optional install).
+"""Skill suites as TorchRL envs: the skill-env base (``base.py``) and its batched env
+(``batched.py``), the suite registry (``suites.py``), the embedded MuJoCo tabletop suite (scene,
+skills, scripted experts, ``tabletop.py``) and the Meta-World suite (``metaworld.py``, an optional
+install). A new suite is one module defining a :class:`SkillEnv` and one :func:`register_suite` call.
 
 Example:
     >>> from ppl_rl.envs import get_suite, make_env, make_expert
@@ -17,14 +19,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 
+from ppl_rl.envs.base import ACTION_DIM, SkillEnv
+from ppl_rl.envs.batched import SkillBatchEnv
 from ppl_rl.envs.expert import ScriptedExpert
 from ppl_rl.envs.lighting import LIGHT_PRESETS, LIGHT_SCHEDULES, LightingSchedule, valid_lighting
 from ppl_rl.envs.skills import Phase, SkillSpec
-from ppl_rl.envs.suites import Suite, get_suite, list_suites, suite_unavailable
-from ppl_rl.envs.tabletop import ACTION_DIM, TabletopEnv
-from ppl_rl.envs.batched import TabletopBatchEnv  # noqa: E402  (needs TabletopEnv)
+from ppl_rl.envs.suites import Suite, SuiteEntry, get_suite, list_suites, register_suite, suite_entry, suite_unavailable
+from ppl_rl.envs.tabletop import TabletopEnv
 # Imports Meta-World itself only when one of its envs is built.
-from ppl_rl.envs.metaworld import MetaWorldBatchEnv, MetaWorldEnv, MetaWorldExpert, is_metaworld_env
+from ppl_rl.envs.metaworld import MetaWorldEnv, MetaWorldExpert
 
 
 def make_env(
@@ -36,8 +39,8 @@ def make_env(
     seed: int | None = None,
     device: str | torch.device = "cpu",
     n_envs: int | None = None,
-) -> TabletopEnv | TabletopBatchEnv | MetaWorldEnv | MetaWorldBatchEnv:
-    """Builds the TorchRL env of one skill of a suite.
+) -> SkillEnv | SkillBatchEnv:
+    """Builds the TorchRL env of one skill of a suite, with the suite's registry entry.
 
     Args:
         suite: suite name (see :func:`list_suites`). Defaults to ``"tabletop"``.
@@ -48,13 +51,13 @@ def make_env(
         render: whether to render the agentview image. Defaults to ``True``.
         seed: seed of the initial-state generator. Defaults to ``None`` (seed 0).
         device: device of the output tensors. Defaults to ``"cpu"``.
-        n_envs: ``None`` (default) for one episode at a time; an int for a
-            :class:`TabletopBatchEnv` (:class:`MetaWorldBatchEnv` for ``metaworld``) of that many
-            simulators (batch size ``[n_envs]``; element ``i`` seeded with ``seed + i``).
+        n_envs: ``None`` (default) for one episode at a time; an int for the suite's batched env
+            (a :class:`SkillBatchEnv`) of that many simulators (batch size ``[n_envs]``; element
+            ``i`` seeded with ``seed + i``).
 
     Returns:
-        A :class:`TabletopEnv` with batch size ``[]``, or a :class:`TabletopBatchEnv`; for the
-        ``metaworld`` suite a :class:`MetaWorldEnv` or a :class:`MetaWorldBatchEnv`.
+        The suite's :class:`SkillEnv` (``TabletopEnv``, ``MetaWorldEnv``...) with batch size
+        ``[]``, or its batched env.
 
     Raises:
         KeyError: unknown suite or skill (the message lists the valid names).
@@ -65,30 +68,29 @@ def make_env(
     if lighting not in LIGHT_SCHEDULES:
         raise ValueError(f"Unknown lighting {lighting!r}; valid values are {valid_lighting()}.")
     spec = get_suite(suite).skill(skill)
-    if suite == "metaworld":
-        from ppl_rl.envs.metaworld import make_metaworld_env
-
-        return make_metaworld_env(spec, image_size=image_size, lighting=lighting, render=render, seed=seed,
-                                  device=device, n_envs=n_envs, suite_name=suite)
+    entry = suite_entry(suite)
     if n_envs is not None:
-        return TabletopBatchEnv(spec, n_envs, image_size=image_size, lighting=lighting, render=render,
-                                seed=seed, device=device, suite_name=suite)
-    return TabletopEnv(spec, image_size=image_size, lighting=lighting, render=render, seed=seed,
-                       device=device, suite_name=suite)
+        return entry.build_batch_env(spec, n_envs, render=render, seed=seed, device=device, image_size=image_size,
+                                     lighting=lighting, suite_name=suite)
+    return entry.make_env(spec, image_size=image_size, lighting=lighting, render=render, seed=seed, device=device,
+                          suite_name=suite)
 
 
-def make_expert(env, seed: int = 0, noise: float = 0.1) -> ScriptedExpert | MetaWorldExpert:
-    """Returns the expert of ``env``'s skill: Meta-World's scripted policy for a
-    :class:`MetaWorldEnv`, else the tabletop's :class:`ScriptedExpert`.
+def make_expert(env, seed: int = 0, noise: float = 0.1):
+    """Returns the expert of ``env``'s skill: its suite's (the registry entry's ``make_expert``).
 
     Args:
         env: the env (or a ``TransformedEnv`` around it) whose simulator the expert reads.
         seed: seed of the expert's own randomness. Defaults to 0.
         noise: standard deviation of the action noise, in action units. Defaults to 0.1.
     """
-    if is_metaworld_env(env):
-        return MetaWorldExpert(env, seed=seed, noise=noise)
-    return ScriptedExpert(env, seed=seed, noise=noise)
+    base = env
+    while not isinstance(base, (SkillEnv, SkillBatchEnv)) and hasattr(base, "base_env"):
+        base = base.base_env
+    if not isinstance(base, (SkillEnv, SkillBatchEnv)):
+        raise TypeError(f"make_expert needs a suite's env (a SkillEnv, or a TransformedEnv around one), got "
+                        f"{type(env).__name__}.")
+    return suite_entry(base.suite_name).make_expert(env, seed=seed, noise=noise)
 
 
 __all__ = [
@@ -96,19 +98,22 @@ __all__ = [
     "LIGHT_PRESETS",
     "LIGHT_SCHEDULES",
     "LightingSchedule",
-    "MetaWorldBatchEnv",
     "MetaWorldEnv",
     "MetaWorldExpert",
     "Phase",
     "ScriptedExpert",
+    "SkillBatchEnv",
+    "SkillEnv",
     "SkillSpec",
     "Suite",
-    "TabletopBatchEnv",
+    "SuiteEntry",
     "TabletopEnv",
     "get_suite",
     "list_suites",
     "make_env",
     "make_expert",
+    "register_suite",
+    "suite_entry",
     "suite_unavailable",
     "valid_lighting",
 ]

@@ -1,10 +1,10 @@
-"""N simulators of one skill stepped inside one TorchRL env (batch size ``[N]``).
+"""N simulators of one skill stepped inside one TorchRL env (batch size ``[N]``), for any suite.
 
 Evaluation runs many seeded episodes of the same skill; stepping them together amortises the
 per-step cost of TensorDict bookkeeping and of the env transforms (flow, frame history) over the
 batch, and lets the policy plan every episode's action chunk in one call.
 
-Why not :class:`torchrl.envs.SerialEnv`: it steps N full ``TabletopEnv`` instances and stacks N
+Why not :class:`torchrl.envs.SerialEnv`: it steps N full single envs and stacks N
 TensorDicts per step; here the simulators are stepped directly and one TensorDict is built for
 the batch (``benchmarks/bench_eval.py`` prints both env-step rates side by side).
 """
@@ -15,7 +15,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import mujoco
 import numpy as np
@@ -24,34 +24,39 @@ from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from ppl_rl import keys
-from ppl_rl.envs.skills import SkillSpec
-from ppl_rl.envs.tabletop import ACTION_DIM, TabletopEnv
+from ppl_rl.envs.base import ACTION_DIM, SkillEnv, skill_specs
 
-__all__ = ["TabletopBatchEnv"]
+__all__ = ["SkillBatchEnv"]
+
+_STATE_LEAF = keys.STATE[-1]
+_IMAGE_GROUP, _CAMERA_LEAF = keys.IMAGE[1], keys.IMAGE[2]
 
 
-class TabletopBatchEnv(EnvBase):
-    """``n_envs`` episodes of one tabletop skill, stepped together (batch size ``[n_envs]``).
+class SkillBatchEnv(EnvBase):
+    """``n_envs`` episodes of one skill, stepped together (batch size ``[n_envs]``), for any suite.
 
-    Each element is a :class:`~ppl_rl.envs.tabletop.TabletopEnv` simulator with its own
-    initial-state generator, so element ``i`` seeded with ``s`` (:meth:`set_seeds`) draws the very
-    initial state a single ``TabletopEnv`` seeded with ``s`` draws, and steps the same physics.
-    Keys, shapes (with a leading ``[n_envs]``) and done semantics are those of ``TabletopEnv``.
+    Each element is a :class:`~ppl_rl.envs.base.SkillEnv` of the suite (built by ``make_element``,
+    without its own rendering) with its own initial-state generator, so element ``i`` seeded with
+    ``s`` (:meth:`set_seeds`) draws the very initial state a single env seeded with ``s`` draws, and
+    steps the same physics. Keys, shapes (with a leading ``[n_envs]``) and done semantics are those
+    of the single env.
+
+    The elements render through one renderer (its GL context costs ~40 ms to create, a Meta-World
+    one ~0.5 s; the rest of an element ~2 ms): their models are copies of one scene, so element
+    ``i`` is drawn by updating the shared scene from its own data, under its own lights (set on
+    element 0's model, which the renderer draws with).
 
     Supports TorchRL's partial resets (``"_reset"`` ``[n_envs, 1]``) and partial steps
     (``"_step"``, written by ``rollout(..., break_when_all_done=True)``): elements that are not
     stepped keep their state and repeat their last observation.
 
     Args:
-        skill: the :class:`~ppl_rl.envs.skills.SkillSpec` to run.
+        make_element: ``() -> SkillEnv`` of the skill, with ``render=False`` (the suite's env
+            factory, e.g. ``functools.partial(TabletopEnv, skill, render=False)``).
         n_envs: number of simulators (``>= 1``).
-        image_size: rendered image size. Defaults to 64.
-        lighting: lighting preset or schedule. Defaults to ``"warm"``.
         render: render ``keys.IMAGE``. Defaults to ``True``.
         seed: element ``i`` is seeded with ``seed + i``. Defaults to ``None`` (``0 + i``).
         device: device of the output tensors. Defaults to ``"cpu"``.
-        n_substeps: physics steps per control step. Defaults to 10.
-        suite_name: name of the suite the skill comes from.
 
     Example:
         >>> from ppl_rl.envs import make_env
@@ -63,49 +68,40 @@ class TabletopBatchEnv(EnvBase):
 
     def __init__(
         self,
-        skill: SkillSpec,
+        make_element: Callable[[], SkillEnv],
         n_envs: int,
-        image_size: int = 64,
-        lighting: str = "warm",
         render: bool = True,
         seed: int | None = None,
         device: str | torch.device = "cpu",
-        n_substeps: int = 10,
-        suite_name: str = "tabletop",
     ) -> None:
         if not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}.")
         super().__init__(device=device, batch_size=torch.Size([n_envs]))
-        self.skill = skill
+        self.envs = [make_element() for _ in range(n_envs)]
+        first = self.envs[0]
+        self.skill = first.skill
+        self.suite_name = first.suite_name
         self.n_envs = n_envs
         self.render_images = bool(render)
-        self.image_size = image_size
-        # The elements render through one renderer (its GL context costs ~40 ms to create, the
-        # rest of an element ~2 ms): their models are copies of one scene, so element i is drawn
-        # by updating the shared scene from its own data, under its own lights.
-        self.envs = [
-            TabletopEnv(skill, image_size=image_size, lighting=lighting, render=False, seed=None,
-                        device="cpu", n_substeps=n_substeps, suite_name=suite_name)
-            for _ in range(n_envs)
-        ]
+        self.image_size = first.image_size
         self._renderer = None
         self._lights: np.ndarray | None = None
         if self.render_images:
-            self._renderer = mujoco.Renderer(self.envs[0].sim.model, image_size, image_size)
-        self.state_dim = self.envs[0].state_dim
+            self._renderer = mujoco.Renderer(first.render_model, self.image_size, self.image_size)
+        self.state_dim = first.state_dim
         self.action_dim = ACTION_DIM
-        self._frames = np.zeros((n_envs, image_size, image_size, 3), dtype=np.uint8)
+        self._frames = np.zeros((n_envs, self.image_size, self.image_size, 3), dtype=np.uint8)
         self._states = np.zeros((n_envs, self.state_dim), dtype=np.float32)
         self._done = np.zeros(n_envs, dtype=bool)
         self._success = np.zeros(n_envs, dtype=bool)
         self._truncated = np.zeros(n_envs, dtype=bool)
-        self._skill_id = torch.full((n_envs, 1), skill.index, dtype=torch.int64, device=self.device)
-        one = TabletopEnv(skill, image_size=image_size, render=render, device="cpu", suite_name=suite_name)
-        self.observation_spec = one.observation_spec.expand(n_envs).to(self.device)
-        self.action_spec = one.action_spec.expand(n_envs, ACTION_DIM).to(self.device)
-        self.reward_spec = one.reward_spec.expand(n_envs, 1).to(self.device)
-        self.done_spec = one.done_spec.expand(n_envs).to(self.device)
-        one.close()
+        self._skill_id = torch.full((n_envs, 1), self.skill.index, dtype=torch.int64, device=self.device)
+        one = skill_specs(self.state_dim, self.image_size, self.render_images, self.skill.instruction,
+                          torch.device("cpu"))
+        self.observation_spec = one["observation_spec"].expand(n_envs).to(self.device)
+        self.action_spec = one["action_spec"].expand(n_envs, ACTION_DIM).to(self.device)
+        self.reward_spec = one["reward_spec"].expand(n_envs, 1).to(self.device)
+        self.done_spec = one["done_spec"].expand(n_envs).to(self.device)
         self._set_seed(seed)
 
     # --- seeding ------------------------------------------------------------------------
@@ -120,11 +116,6 @@ class TabletopBatchEnv(EnvBase):
         for env, s in zip(self.envs, seeds):
             env._set_seed(int(s))
 
-    @property
-    def seed_values(self) -> list[int]:
-        """The seed each element was last seeded with."""
-        return [env.seed_value for env in self.envs]
-
     # --- EnvBase API --------------------------------------------------------------------
     def _mask(self, td: TensorDictBase | None, key: str) -> np.ndarray:
         if td is None or key not in td.keys():
@@ -133,13 +124,13 @@ class TabletopBatchEnv(EnvBase):
 
     def _refresh(self, i: int) -> None:
         env = self.envs[i]
-        self._states[i] = env.sim.state()
+        self._states[i] = env.state()
         if self._renderer is not None:
             lights = env.lighting(env.step_count)
             if self._lights is None or not np.array_equal(lights, self._lights):
-                self.envs[0].sim.set_lights(lights)  # the shared renderer draws with model 0's lights
+                self.envs[0].set_lights(lights)  # the shared renderer draws with model 0's lights
                 self._lights = np.array(lights, copy=True)
-            self._renderer.update_scene(env.sim.data, camera="agentview")
+            self._renderer.update_scene(env.render_data, camera=env.camera)
             self._renderer.render(out=self._frames[i])
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -170,11 +161,11 @@ class TabletopBatchEnv(EnvBase):
 
     def _observe(self, extra: dict[str, torch.Tensor]) -> TensorDict:
         n = torch.Size([self.n_envs])
-        obs = {"state": torch.from_numpy(self._states.copy()).to(self.device)}
+        obs = {_STATE_LEAF: torch.from_numpy(self._states.copy()).to(self.device)}
         if self.render_images:
             img = torch.from_numpy(np.ascontiguousarray(self._frames.transpose(0, 3, 1, 2)))
-            obs["image"] = TensorDict._new_unsafe({"agentview": img.to(self.device)}, batch_size=n,
-                                                  device=self.device)
+            obs[_IMAGE_GROUP] = TensorDict._new_unsafe({_CAMERA_LEAF: img.to(self.device)}, batch_size=n,
+                                                       device=self.device)
         success = torch.from_numpy(self._success.copy()).to(self.device).unsqueeze(-1)
         return TensorDict._new_unsafe(
             {

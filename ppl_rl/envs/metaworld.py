@@ -1,8 +1,8 @@
 """Meta-World v3 tasks as TorchRL environments: the ``metaworld`` suite.
 
 Every Meta-World v3 task (``reach-v3``, ``drawer-open-v3``, ...; :func:`task_names`) is a skill of
-the suite, under Meta-World's own name, with the keys, specs and done semantics of
-:class:`~ppl_rl.envs.tabletop.TabletopEnv`, so demonstration collection, storage, datasets,
+the suite, under Meta-World's own name, as a :class:`~ppl_rl.envs.base.SkillEnv` (the keys,
+specs and done semantics of every suite; batched by :class:`~ppl_rl.envs.batched.SkillBatchEnv`), so demonstration collection, storage, datasets,
 training and evaluation run on it unchanged. The experts are Meta-World's scripted policies
 (``metaworld.policies``) behind the interface of :class:`~ppl_rl.envs.expert.ScriptedExpert`.
 
@@ -30,14 +30,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 import torch
-from tensordict import NonTensorData, TensorDict, TensorDictBase
-from torchrl.envs import EnvBase
+from tensordict import TensorDictBase
 
 from ppl_rl import keys
-from ppl_rl.envs.batched import TabletopBatchEnv
-from ppl_rl.envs.lighting import LightingSchedule
+from ppl_rl.envs.base import ACTION_DIM, SkillEnv
 from ppl_rl.envs.skills import SkillSpec
-from ppl_rl.envs.tabletop import ACTION_DIM, TabletopEnv
+from ppl_rl.envs.suites import SuiteEntry, register_suite
 
 __all__ = [
     "DEFAULT_CAMERA",
@@ -45,13 +43,11 @@ __all__ = [
     "LIFELONG_TASKS",
     "METAWORLD_INSTALL",
     "PRETRAIN_TASKS",
+    "METAWORLD",
     "STATE_DIM",
-    "MetaWorldBatchEnv",
     "MetaWorldEnv",
     "MetaWorldExpert",
     "instruction_of",
-    "is_metaworld_env",
-    "make_metaworld_env",
     "metaworld_missing",
     "metaworld_skills",
     "state_bounds",
@@ -109,7 +105,6 @@ DEFAULT_HORIZON = 500
 DEFAULT_CAMERA = "corner3"
 _UPSIDE_DOWN_CAMERAS = ("corner", "corner2", "corner3", "corner4")
 
-_EMPTY = torch.Size([])
 
 
 # --- availability and task names ---------------------------------------------------------------
@@ -219,10 +214,10 @@ def _turn_cameras_upright(model: mujoco.MjModel) -> None:
             model.cam_quat[i] = q
 
 
-class MetaWorldEnv(EnvBase):
+class MetaWorldEnv(SkillEnv):
     """One Meta-World v3 task as a TorchRL environment (batch size ``[]``).
 
-    Keys, shapes and done semantics are those of :class:`~ppl_rl.envs.tabletop.TabletopEnv`:
+    Keys, shapes and done semantics are those of every :class:`~ppl_rl.envs.base.SkillEnv`:
 
         ``keys.IMAGE``: uint8 ``[3, H, W]`` from the agent-view camera (only if ``render``).
         ``keys.STATE``: float32 ``[39]``, Meta-World's observation with the goal visible::
@@ -287,14 +282,7 @@ class MetaWorldEnv(EnvBase):
             raise KeyError(f"Unknown Meta-World task {skill.name!r}; valid tasks are {names}.")
         if not isinstance(image_size, int) or image_size < 8:
             raise ValueError(f"image_size must be an int >= 8, got {image_size!r}.")
-        super().__init__(device=device, batch_size=torch.Size([]))
-        self.skill = skill
-        self.suite_name = suite_name
-        self.image_size = image_size
-        self.render_images = bool(render)
-        self.lighting = LightingSchedule(lighting, skill.horizon)
-        self.state_dim = STATE_DIM
-        self.action_dim = ACTION_DIM
+        super().__init__(skill, STATE_DIM, image_size, lighting, render, device, suite_name)
         self.mw = _make_task_env(skill.name)
         # Meta-World refuses to step past its own max_path_length (500).
         self.mw.max_path_length = max(self.mw.max_path_length, skill.horizon)
@@ -311,45 +299,22 @@ class MetaWorldEnv(EnvBase):
             raise ValueError(f"Unknown camera {camera!r}; valid cameras are {valid}.")
         self.camera = camera
         self._light_ids = np.arange(model.nlight)
-        # One renderer per env, reused for every frame (creating one costs a GL context).
-        self._renderer = mujoco.Renderer(model, image_size, image_size) if self.render_images else None
-        self._frame = np.empty((image_size, image_size, 3), dtype=np.uint8)
         #: The latest raw observation (float64 ``[39]``), what Meta-World's policies read.
         self.last_obs = np.zeros(STATE_DIM)
-        self.seed_value = 0
-        self.episode_index = -1
-        self.step_count = 0
-        self._skill_id = torch.tensor([skill.index], dtype=torch.int64, device=self.device)
-        self._make_specs()
-        self._set_seed(seed if seed is not None else 0)
+        self._start(seed)
 
-    # --- specs --------------------------------------------------------------------------
-    # The tabletop env's keys and specs contract, with this env's state width.
-    _make_specs = TabletopEnv._make_specs
-
-    # --- simulator-level API (shared with MetaWorldBatchEnv) -------------------------------
-    def _set_seed(self, seed: int | None) -> None:
-        seed = 0 if seed is None else int(seed)
-        self.seed_value = seed
+    # --- the simulator interface --------------------------------------------------------------
+    def _seed_sim(self, seed: int) -> None:
         self.mw.seed(seed)
-        # Episodes are counted from the seed so that experts key their randomness on
-        # (seed, episode) and a re-seeded env replays bit-identically.
-        self.episode_index = -1
 
-    def begin_episode(self) -> bool:
-        """Draws the next initial state from the env's generator; returns the success flag."""
-        self.episode_index += 1
-        self.step_count = 0
+    def _begin_sim(self) -> bool:
         self.last_obs, _ = self.mw.reset()
         _, info = self.mw.evaluate_state(self.last_obs, np.zeros(ACTION_DIM, dtype=np.float32))
         return bool(info["success"])
 
-    def advance(self, action: np.ndarray) -> tuple[bool, bool]:
-        """Applies one ``[4]`` action; returns ``(success, truncated)``."""
+    def _advance_sim(self, action: np.ndarray) -> bool:
         self.last_obs, _, _, _, info = self.mw.step(np.asarray(action, dtype=np.float32))
-        self.step_count += 1
-        success = bool(info["success"])
-        return success, self.step_count >= self.skill.horizon and not success
+        return bool(info["success"])
 
     def state(self) -> np.ndarray:
         """The current state, float32 ``[39]``."""
@@ -364,164 +329,16 @@ class MetaWorldEnv(EnvBase):
         m.vis.headlight.ambient[:] = colours[2]
         m.vis.headlight.diffuse[:] = colours[3]
 
-    def render_into(self, out: np.ndarray) -> None:
-        """Renders the agent-view frame into ``out`` (uint8 ``[H, W, 3]``)."""
-        if not self.lighting.is_static or self.step_count == 0:
-            self.set_lights(self.lighting(self.step_count))
-        self._renderer.update_scene(self.mw.data, camera=self.camera)
-        self._renderer.render(out=out)
+    @property
+    def render_model(self) -> mujoco.MjModel:
+        return self.mw.model
 
-    def render_frame(self, size: int | None = None) -> np.ndarray:
-        """Renders the current scene as an ``[H, W, 3]`` uint8 array (e.g. for figures).
+    @property
+    def render_data(self) -> mujoco.MjData:
+        return self.mw.data
 
-        Args:
-            size: image size; defaults to the env's ``image_size``. Another size uses a temporary
-                renderer.
-        """
-        self.set_lights(self.lighting(self.step_count))
-        size = size or self.image_size
-        if size == self.image_size and self._renderer is not None:
-            self._renderer.update_scene(self.mw.data, camera=self.camera)
-            return self._renderer.render().copy()
-        with mujoco.Renderer(self.mw.model, size, size) as r:
-            r.update_scene(self.mw.data, camera=self.camera)
-            return r.render().copy()
-
-    # --- EnvBase API --------------------------------------------------------------------
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        success = self.begin_episode()
-        flags = torch.tensor([[success], [False], [False], [False]], device=self.device).unbind(0)
-        return self._observe(flags[0], {keys.DONE: flags[1], keys.TERMINATED: flags[2],
-                                        keys.TRUNCATED: flags[3]})
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(keys.ACTION)
-        if not isinstance(action, torch.Tensor) or action.shape != (ACTION_DIM,) or action.dtype != torch.float32:
-            got = (f"shape={tuple(action.shape)}, dtype={action.dtype}" if isinstance(action, torch.Tensor)
-                   else type(action).__name__)
-            raise ValueError(f"{type(self).__name__} expects {keys.ACTION!r} as Bounded(low=-1, high=1, "
-                             f"shape=({ACTION_DIM},), dtype=torch.float32); got {got}.")
-        success, truncated = self.advance(action.detach().cpu().numpy())
-        flags = torch.tensor([[success], [success], [truncated], [success or truncated]],
-                             device=self.device).unbind(0)
-        return self._observe(flags[0], {keys.REWARD: flags[0].to(torch.float32), keys.TERMINATED: flags[1],
-                                        keys.TRUNCATED: flags[2], keys.DONE: flags[3]})
-
-    def _observe(self, success: torch.Tensor, extra: dict[str, torch.Tensor]) -> TensorDict:
-        obs = {"state": torch.from_numpy(self.state()).to(self.device)}
-        if self.render_images:
-            self.render_into(self._frame)
-            img = torch.from_numpy(self._frame.transpose(2, 0, 1).copy()).to(self.device)
-            obs["image"] = TensorDict._new_unsafe({"agentview": img}, batch_size=_EMPTY, device=self.device)
-        return TensorDict._new_unsafe(
-            {
-                keys.OBSERVATION: TensorDict._new_unsafe(obs, batch_size=_EMPTY, device=self.device),
-                keys.SKILL_ID: self._skill_id.clone(),
-                keys.SUCCESS: success,
-                keys.INSTRUCTION: NonTensorData(self.skill.instruction, batch_size=_EMPTY, device=self.device),
-                **extra,
-            },
-            batch_size=_EMPTY,
-            device=self.device,
-        )
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+    def _close_sim(self) -> None:
         self.mw.close()
-        super().close(raise_if_closed=raise_if_closed)
-
-
-class MetaWorldBatchEnv(TabletopBatchEnv):
-    """``n_envs`` episodes of one Meta-World task, stepped together (batch size ``[n_envs]``).
-
-    The batching (seeds per element with :meth:`set_seeds`, partial resets and steps, one
-    TensorDict per step) is :class:`~ppl_rl.envs.batched.TabletopBatchEnv`'s; the elements are
-    :class:`MetaWorldEnv` simulators. Element ``i`` seeded with ``s`` runs, and renders, the very
-    episode a single ``MetaWorldEnv`` seeded with ``s`` runs.
-
-    The elements render through the renderer of element 0 (a GL context costs about 0.5 s to
-    create): the poses of what is drawn live in each element's ``MjData``, and a Meta-World task
-    changes no other model field that rendering reads (a frame drawn so equals the element's own,
-    pixel for pixel, on every v3 task, checked in ``tests/envs/test_metaworld.py`` on one).
-
-    Args:
-        skill: the task's :class:`~ppl_rl.envs.skills.SkillSpec`.
-        n_envs: number of simulators (``>= 1``).
-        image_size: rendered image size. Defaults to 64.
-        lighting: lighting preset or schedule. Defaults to ``"warm"``.
-        render: render ``keys.IMAGE``. Defaults to ``True``.
-        seed: element ``i`` is seeded with ``seed + i``. Defaults to ``None`` (``0 + i``).
-        device: device of the output tensors. Defaults to ``"cpu"``.
-        suite_name: name of the suite the skill comes from.
-    """
-
-    def __init__(
-        self,
-        skill: SkillSpec,
-        n_envs: int,
-        image_size: int = 64,
-        lighting: str = "warm",
-        render: bool = True,
-        seed: int | None = None,
-        device: str | torch.device = "cpu",
-        suite_name: str = "metaworld",
-    ) -> None:
-        if not isinstance(n_envs, int) or n_envs < 1:
-            raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}.")
-        EnvBase.__init__(self, device=device, batch_size=torch.Size([n_envs]))
-        self.skill = skill
-        self.n_envs = n_envs
-        self.render_images = bool(render)
-        self.image_size = image_size
-        self.envs = [MetaWorldEnv(skill, image_size=image_size, lighting=lighting, render=render and i == 0,
-                                  device="cpu", suite_name=suite_name) for i in range(n_envs)]
-        self._renderer = None  # element 0's renderer draws every element; element 0 closes it
-        self._lights: np.ndarray | None = None
-        self.state_dim = STATE_DIM
-        self.action_dim = ACTION_DIM
-        self._frames = np.zeros((n_envs, image_size, image_size, 3), dtype=np.uint8)
-        self._states = np.zeros((n_envs, STATE_DIM), dtype=np.float32)
-        self._done = np.zeros(n_envs, dtype=bool)
-        self._success = np.zeros(n_envs, dtype=bool)
-        self._truncated = np.zeros(n_envs, dtype=bool)
-        self._skill_id = torch.full((n_envs, 1), skill.index, dtype=torch.int64, device=self.device)
-        one = self.envs[0]
-        self.observation_spec = one.observation_spec.expand(n_envs).to(self.device)
-        self.action_spec = one.action_spec.expand(n_envs, ACTION_DIM).to(self.device)
-        self.reward_spec = one.reward_spec.expand(n_envs, 1).to(self.device)
-        self.done_spec = one.done_spec.expand(n_envs).to(self.device)
-        self._set_seed(seed)
-
-    def _refresh(self, i: int) -> None:
-        env, first = self.envs[i], self.envs[0]
-        self._states[i] = env.state()
-        if self.render_images:
-            lights = env.lighting(env.step_count)
-            if self._lights is None or not np.array_equal(lights, self._lights):
-                first.set_lights(lights)  # the shared renderer draws with element 0's lights
-                self._lights = np.array(lights, copy=True)
-            first._renderer.update_scene(env.mw.data, camera=first.camera)
-            first._renderer.render(out=self._frames[i])
-
-
-def make_metaworld_env(
-    skill: SkillSpec,
-    image_size: int = 64,
-    lighting: str = "warm",
-    render: bool = True,
-    seed: int | None = None,
-    device: str | torch.device = "cpu",
-    n_envs: int | None = None,
-    suite_name: str = "metaworld",
-) -> MetaWorldEnv | MetaWorldBatchEnv:
-    """A :class:`MetaWorldEnv`, or a :class:`MetaWorldBatchEnv` of ``n_envs`` (see ``ppl_rl.envs.make_env``)."""
-    if n_envs is not None:
-        return MetaWorldBatchEnv(skill, n_envs, image_size=image_size, lighting=lighting, render=render, seed=seed,
-                                 device=device, suite_name=suite_name)
-    return MetaWorldEnv(skill, image_size=image_size, lighting=lighting, render=render, seed=seed, device=device,
-                        suite_name=suite_name)
 
 
 # --- the experts ------------------------------------------------------------------------------
@@ -580,8 +397,11 @@ class MetaWorldExpert:
         return tensordict
 
 
-def is_metaworld_env(env) -> bool:
-    """Whether ``env`` is a :class:`MetaWorldEnv` or a ``TransformedEnv`` around one."""
-    while not isinstance(env, MetaWorldEnv) and hasattr(env, "base_env"):
-        env = env.base_env
-    return isinstance(env, MetaWorldEnv)
+def _expert(env, seed: int = 0, noise: float = 0.1) -> MetaWorldExpert:
+    return MetaWorldExpert(env, seed=seed, noise=noise)
+
+
+#: The Meta-World suite's registry entry (proprioception: hand position and gripper opening).
+METAWORLD = register_suite(SuiteEntry("metaworld", metaworld_skills, make_env=MetaWorldEnv, make_expert=_expert,
+                                      state_bounds=state_bounds, proprio_dims=(0, 1, 2, 3),
+                                      missing=metaworld_missing))

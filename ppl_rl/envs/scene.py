@@ -38,7 +38,6 @@ CABINET_POS = (0.30, 0.30)
 DRAWER_FRONT_X = 0.20
 DRAWER_INNER_HALF = (0.085, 0.085)  # inner tray half size (x, y)
 DRAWER_BOTTOM_Z = 0.012  # top face of the tray floor
-DRAWER_WALL_TOP_Z = 0.07
 DRAWER_MAX_OPEN = 0.16
 #: Handle bar of the drawer: ``x = DRAWER_FRONT_X - DRAWER_HANDLE_OFFSET - opening``.
 DRAWER_HANDLE_OFFSET = 0.055

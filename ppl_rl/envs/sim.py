@@ -114,10 +114,6 @@ class TabletopSim:
         """Tool centre point (between the fingers), world frame, ``[3]`` (a copy)."""
         return self._home + self.data.qpos[self._grip_qadr]
 
-    def gripper_width(self) -> float:
-        """Distance between the inner finger faces (metres)."""
-        return float(self.data.qpos[self._finger_qadr].sum())
-
     def obj_pos(self, name: str) -> np.ndarray:
         """World position of an object's body origin, ``[3]`` (a copy)."""
         a = self._obj_qadr[name]

@@ -1,15 +1,17 @@
-"""Registry of skill suites."""
+"""Registry of skill suites: one :class:`SuiteEntry` per suite (its skills, env and batched-env
+factories, expert, proprioceptive state slice, state bounds and install requirement)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
 
 import numpy as np
+import torch
 
-from ppl_rl.envs.sim import PROPRIO_DIMS as TABLETOP_PROPRIO_DIMS
-from ppl_rl.envs.sim import state_bounds as tabletop_state_bounds
-from ppl_rl.envs.skills import SkillSpec, tabletop_skills
+from ppl_rl.envs.skills import SkillSpec
 
 
 @dataclass
@@ -65,36 +67,89 @@ class Suite:
             ) from None
 
 
-def _metaworld_skills() -> list[SkillSpec]:
-    from ppl_rl.envs.metaworld import metaworld_skills  # imports Meta-World: only when asked for
+@dataclass(frozen=True)
+class SuiteEntry:
+    """What the registry knows of a suite: how to build its skills, envs and expert.
 
-    return metaworld_skills()
+    A suite is one module that defines an entry and one :func:`register_suite` call (the
+    built-in suites: :data:`_BUILTIN`).
+
+    Args:
+        name: suite name (``env.suite=``).
+        skills: ``() -> [SkillSpec]``, pre-training skills first.
+        make_env: ``(skill, *, image_size, lighting, render, seed, device, suite_name) -> SkillEnv``.
+        make_expert: ``(env, seed, noise) -> expert`` (a ``td -> td`` writing ``ACTION`` and
+            ``EXPERT_ACTION``); ``env`` may be a ``TransformedEnv`` around the suite's env.
+        make_batch_env: ``(skill, n_envs, *, image_size, lighting, render, seed, device, suite_name)
+            -> env of batch size [n_envs]``; default: a :class:`~ppl_rl.envs.batched.SkillBatchEnv`
+            of ``make_env`` elements.
+        state_bounds: ``() -> (low, high)``, the range of every state dimension; ``None``: unknown.
+        proprio_dims: the state dimensions that are proprioception (``policy.state=proprio``);
+            ``None``: the suite does not say.
+        missing: ``() -> why the suite cannot run here (one line, naming the install) or None``;
+            ``None``: the suite needs no optional install.
+    """
+
+    name: str
+    skills: Callable[[], list[SkillSpec]]
+    make_env: Callable[..., Any]
+    make_expert: Callable[..., Any]
+    make_batch_env: Callable[..., Any] | None = None
+    state_bounds: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None
+    proprio_dims: tuple[int, ...] | None = None
+    missing: Callable[[], str | None] | None = None
+
+    def build_batch_env(self, skill: SkillSpec, n_envs: int, *, render: bool = True, seed: int | None = None,
+                        device: str | torch.device = "cpu", **env_kwargs: Any):
+        """The batched env of ``n_envs`` episodes of ``skill`` (``make_batch_env``, else a
+        :class:`~ppl_rl.envs.batched.SkillBatchEnv` of ``make_env`` elements on the CPU)."""
+        if self.make_batch_env is not None:
+            return self.make_batch_env(skill, n_envs, render=render, seed=seed, device=device, **env_kwargs)
+        from ppl_rl.envs.batched import SkillBatchEnv
+
+        element = partial(self.make_env, skill, render=False, seed=None, device="cpu", **env_kwargs)
+        return SkillBatchEnv(element, n_envs, render=render, seed=seed, device=device)
 
 
-def _metaworld_state_bounds() -> tuple[np.ndarray, np.ndarray]:
-    from ppl_rl.envs.metaworld import state_bounds
-
-    return state_bounds()
+_REGISTRY: dict[str, SuiteEntry] = {}
 
 
-def _metaworld_missing() -> str | None:
-    from ppl_rl.envs.metaworld import metaworld_missing
+def register_suite(entry: SuiteEntry) -> SuiteEntry:
+    """Adds ``entry`` to the registry (replacing a suite of the same name); returns it."""
+    _REGISTRY[entry.name] = entry
+    return entry
 
-    return metaworld_missing()
+
+def suite_entry(name: str) -> SuiteEntry:
+    """The registry entry of suite ``name``.
+
+    Raises:
+        KeyError: for an unknown suite; the message lists the valid ones.
+    """
+    _load_builtin()
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"Unknown suite {name!r}; valid suites are {list_suites()}.") from None
 
 
-_SUITES = {"tabletop": (tabletop_skills, tabletop_state_bounds),
-           "metaworld": (_metaworld_skills, _metaworld_state_bounds)}
-#: Proprioceptive state dimensions per suite (tabletop: gripper position and width; metaworld:
-#: hand position and gripper opening).
-_PROPRIO_DIMS = {"tabletop": TABLETOP_PROPRIO_DIMS, "metaworld": (0, 1, 2, 3)}
-#: Suites that need an optional install: ``() -> why the suite cannot run here (one line) or None``.
-_REQUIREMENTS = {"metaworld": _metaworld_missing}
+#: The built-in suites: ``(name, module)``; the module registers the suite's entry when imported
+#: (Meta-World's module imports Meta-World itself only when one of its envs or skills is built).
+_BUILTIN = (("tabletop", "ppl_rl.envs.tabletop"), ("metaworld", "ppl_rl.envs.metaworld"))
+
+
+def _load_builtin() -> None:
+    import importlib
+
+    for name, module in _BUILTIN:
+        if name not in _REGISTRY:
+            importlib.import_module(module)
 
 
 def list_suites() -> list[str]:
     """Returns the names of the registered suites (installed or not, see :func:`suite_unavailable`)."""
-    return list(_SUITES)
+    _load_builtin()
+    return list(_REGISTRY)
 
 
 def suite_unavailable(name: str) -> str | None:
@@ -104,8 +159,9 @@ def suite_unavailable(name: str) -> str | None:
         >>> suite_unavailable("tabletop") is None
         True
     """
-    check = _REQUIREMENTS.get(name)
-    return check() if check is not None else None
+    _load_builtin()
+    entry = _REGISTRY.get(name)
+    return entry.missing() if entry is not None and entry.missing is not None else None
 
 
 def get_suite(name: str) -> Suite:
@@ -116,10 +172,8 @@ def get_suite(name: str) -> Suite:
         ModuleNotFoundError: the suite needs an optional install that is missing here (the
             message names the install command).
     """
-    if name not in _SUITES:
-        raise KeyError(f"Unknown suite {name!r}; valid suites are {list_suites()}.")
+    entry = suite_entry(name)
     missing = suite_unavailable(name)
     if missing:
         raise ModuleNotFoundError(missing)
-    skills, bounds = _SUITES[name]
-    return Suite(name, skills(), state_bounds=bounds, proprio_dims=_PROPRIO_DIMS.get(name))
+    return Suite(name, entry.skills(), state_bounds=entry.state_bounds, proprio_dims=entry.proprio_dims)

@@ -10,23 +10,20 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 import torch
-from tensordict import NonTensorData, TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase
 
-from ppl_rl import keys
-from ppl_rl.envs.lighting import LightingSchedule
-from ppl_rl.envs.sim import STATE_DIM, TabletopSim
-from ppl_rl.envs.skills import SkillSpec
+from ppl_rl.envs.base import ACTION_DIM, SkillEnv
+from ppl_rl.envs.sim import PROPRIO_DIMS, STATE_DIM, TabletopSim, state_bounds
+from ppl_rl.envs.skills import SkillSpec, tabletop_skills
+from ppl_rl.envs.suites import SuiteEntry, register_suite
 
-ACTION_DIM = 4
-_EMPTY = torch.Size([])
+__all__ = ["ACTION_DIM", "TABLETOP", "TabletopEnv"]
 
 
-class TabletopEnv(EnvBase):
+class TabletopEnv(SkillEnv):
     """One skill of the tabletop suite as a TorchRL environment (batch size ``[]``).
 
-    The scene (table, Cartesian parallel-jaw gripper, cube, mug, banana, plate, pot with a
+    A :class:`~ppl_rl.envs.base.SkillEnv` over :class:`~ppl_rl.envs.sim.TabletopSim`. The scene
+    (table, Cartesian parallel-jaw gripper, cube, mug, banana, plate, pot with a
     handle, a cabinet with a drawer, a button) is shared by all skills; a skill sets the
     instruction, the initial articulation, the success predicate and the horizon. Control runs
     at 20 Hz (``n_substeps`` physics steps of 5 ms per action).
@@ -83,181 +80,47 @@ class TabletopEnv(EnvBase):
         n_substeps: int = 10,
         suite_name: str = "tabletop",
     ) -> None:
-        if not isinstance(image_size, int) or image_size < 8:
-            raise ValueError(f"image_size must be an int >= 8, got {image_size!r}.")
-        super().__init__(device=device, batch_size=torch.Size([]))
-        self.skill = skill
-        self.suite_name = suite_name
-        self.image_size = image_size
-        self.render_images = bool(render)
-        self.lighting = LightingSchedule(lighting, skill.horizon)
+        super().__init__(skill, STATE_DIM, image_size, lighting, render, device, suite_name)
         self.n_substeps = int(n_substeps)
         self.sim = TabletopSim(n_substeps=self.n_substeps, offscreen_size=max(image_size, 256))
-        self.state_dim = STATE_DIM
-        self.action_dim = ACTION_DIM
-        # One renderer per env, reused for every frame (creating one costs a GL context).
-        self._renderer = (
-            mujoco.Renderer(self.sim.model, image_size, image_size) if self.render_images else None
-        )
-        self._camera = "agentview"
-        self._frame = np.empty((image_size, image_size, 3), dtype=np.uint8)
         self._rng = np.random.default_rng(0)
-        self.seed_value = 0
-        self.episode_index = -1
-        self.step_count = 0
         self.episode_info: dict = {}
-        self._skill_id = torch.tensor([skill.index], dtype=torch.int64, device=self.device)
-        self._make_specs()
-        self._set_seed(seed if seed is not None else 0)
+        self._start(seed)
 
-    # --- specs --------------------------------------------------------------------------
-    def _make_specs(self) -> None:
-        # Reads only what every skill env of the package sets (state_dim, render_images,
-        # image_size, skill, device): MetaWorldEnv uses it as is.
-        obs = {"state": Unbounded(shape=(self.state_dim,), dtype=torch.float32, device=self.device)}
-        if self.render_images:
-            s = self.image_size
-            obs["image"] = Composite(
-                agentview=Bounded(0, 255, shape=(3, s, s), dtype=torch.uint8, device=self.device),
-                device=self.device,
-            )
-        self.observation_spec = Composite(
-            {
-                keys.OBSERVATION: Composite(obs, device=self.device),
-                keys.INSTRUCTION: NonTensor(shape=(), example_data=self.skill.instruction,
-                                            device=self.device),
-                keys.SKILL_ID: Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
-                keys.SUCCESS: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            },
-            device=self.device,
-        )
-        self.action_spec = Bounded(-1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32, device=self.device)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            {
-                k: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
-                for k in (keys.DONE, keys.TERMINATED, keys.TRUNCATED)
-            },
-            device=self.device,
-        )
-
-    # --- EnvBase API --------------------------------------------------------------------
-    def _set_seed(self, seed: int | None) -> None:
-        seed = 0 if seed is None else int(seed)
-        self.seed_value = seed
+    # --- the simulator interface --------------------------------------------------------
+    def _seed_sim(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)
-        # Episodes are counted from the seed so that experts can key their randomness on
-        # (seed, episode) and a re-seeded env replays bit-identically.
-        self.episode_index = -1
 
-    def begin_episode(self) -> bool:
-        """Draws the next initial state from the env's generator; returns the success flag.
-
-        The simulator-level part of :meth:`reset`, shared with
-        :class:`~ppl_rl.envs.batched.TabletopBatchEnv`.
-        """
-        self.episode_index += 1
-        self.step_count = 0
+    def _begin_sim(self) -> bool:
         self.episode_info = self.skill.init_fn(self.sim, self._rng)
-        return bool(self.skill.success_fn(self.sim, self.episode_info))
+        return self.skill.success_fn(self.sim, self.episode_info)
 
-    def advance(self, action: np.ndarray) -> tuple[bool, bool]:
-        """Applies one ``[4]`` action to the simulator; returns ``(success, truncated)``.
-
-        The simulator-level part of :meth:`step`, shared with
-        :class:`~ppl_rl.envs.batched.TabletopBatchEnv`.
-        """
+    def _advance_sim(self, action: np.ndarray) -> bool:
         self.sim.apply_action(action)
-        self.step_count += 1
-        success = bool(self.skill.success_fn(self.sim, self.episode_info))
-        return success, self.step_count >= self.skill.horizon and not success
+        return self.skill.success_fn(self.sim, self.episode_info)
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        success = self.begin_episode()
-        flags = torch.tensor([[success], [False], [False], [False]], device=self.device).unbind(0)
-        return self._observe(flags[0], {keys.DONE: flags[1], keys.TERMINATED: flags[2],
-                                        keys.TRUNCATED: flags[3]})
+    def state(self) -> np.ndarray:
+        """The current state, float32 ``[31]``."""
+        return self.sim.state()
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(keys.ACTION)
-        if (
-            not isinstance(action, torch.Tensor)
-            or action.shape != (ACTION_DIM,)
-            or action.dtype != torch.float32
-        ):
-            got = (
-                f"shape={tuple(action.shape)}, dtype={action.dtype}"
-                if isinstance(action, torch.Tensor) else type(action).__name__
-            )
-            raise ValueError(
-                f"{type(self).__name__} expects {keys.ACTION!r} as Bounded(low=-1, high=1, "
-                f"shape=({ACTION_DIM},), dtype=torch.float32); got {got}."
-            )
-        success, truncated = self.advance(action.detach().cpu().numpy())
-        # One allocation for all per-step flags (small-tensor creation dominates the step cost).
-        flags = torch.tensor(
-            [[success], [success], [truncated], [success or truncated]], device=self.device
-        ).unbind(0)
-        reward = flags[0].to(torch.float32)
-        return self._observe(flags[0], {keys.REWARD: reward, keys.TERMINATED: flags[1],
-                                        keys.TRUNCATED: flags[2], keys.DONE: flags[3]})
+    def set_lights(self, colours: np.ndarray) -> None:
+        self.sim.set_lights(colours)
 
-    # --- observations -------------------------------------------------------------------
-    def _observe(self, success: torch.Tensor, extra: dict[str, torch.Tensor]) -> TensorDict:
-        state = torch.from_numpy(self.sim.state())
-        if self.device.type != "cpu":
-            state = state.to(self.device)
-        obs = {"state": state}
-        if self.render_images:
-            # ``_new_unsafe`` skips the checks of TensorDict's constructor: the content is built
-            # here and known to be consistent, and the checks cost as much as the physics.
-            obs["image"] = TensorDict._new_unsafe({"agentview": self._render_image()}, batch_size=_EMPTY,
-                                                  device=self.device)
-        out = TensorDict._new_unsafe(
-            {
-                keys.OBSERVATION: TensorDict._new_unsafe(obs, batch_size=_EMPTY, device=self.device),
-                keys.SKILL_ID: self._skill_id.clone(),
-                keys.SUCCESS: success,
-                keys.INSTRUCTION: NonTensorData(self.skill.instruction, batch_size=_EMPTY,
-                                                device=self.device),
-                **extra,
-            },
-            batch_size=_EMPTY,
-            device=self.device,
-        )
-        return out
+    @property
+    def render_model(self) -> mujoco.MjModel:
+        return self.sim.model
 
-    def render_into(self, out: np.ndarray) -> None:
-        """Renders the agentview frame into ``out`` (uint8 ``[H, W, 3]``)."""
-        if not self.lighting.is_static or self.step_count == 0:
-            self.sim.set_lights(self.lighting(self.step_count))
-        self._renderer.update_scene(self.sim.data, camera=self._camera)
-        self._renderer.render(out=out)
+    @property
+    def render_data(self) -> mujoco.MjData:
+        return self.sim.data
 
-    def _render_image(self) -> torch.Tensor:
-        self.render_into(self._frame)
-        img = torch.from_numpy(self._frame.transpose(2, 0, 1).copy())
-        return img if self.device.type == "cpu" else img.to(self.device)
 
-    def render_frame(self, size: int | None = None) -> np.ndarray:
-        """Renders the current scene as an ``[H, W, 3]`` uint8 array (e.g. for figures).
+def _expert(env, seed: int = 0, noise: float = 0.1):
+    from ppl_rl.envs.expert import ScriptedExpert  # it imports this module
 
-        Args:
-            size: image size; defaults to the env's ``image_size``. A different size uses a
-                temporary renderer.
-        """
-        self.sim.set_lights(self.lighting(self.step_count))
-        if size is None or (size == self.image_size and self._renderer is not None):
-            if self._renderer is None:
-                self._renderer = mujoco.Renderer(self.sim.model, self.image_size, self.image_size)
-            self._renderer.update_scene(self.sim.data, camera=self._camera)
-            return self._renderer.render().copy()
-        with mujoco.Renderer(self.sim.model, size, size) as r:
-            r.update_scene(self.sim.data, camera=self._camera)
-            return r.render().copy()
+    return ScriptedExpert(env, seed=seed, noise=noise)
 
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        super().close(raise_if_closed=raise_if_closed)
+
+#: The tabletop suite's registry entry (proprioception: gripper position and width).
+TABLETOP = register_suite(SuiteEntry("tabletop", tabletop_skills, make_env=TabletopEnv, make_expert=_expert,
+                                     state_bounds=state_bounds, proprio_dims=PROPRIO_DIMS))

@@ -571,7 +571,7 @@ class ChunkDiffusionActor(MultiStepActorWrapper):
         ...                              "action": dict(min=-torch.ones(4), max=torch.ones(4))})
         >>> from tensordict import TensorDict
         >>> actor = ChunkDiffusionActor(policy, seed=0)
-        >>> td = TensorDict({STATE_HISTORY: torch.zeros(2, 2, 10), "is_init": torch.ones(2, 1, dtype=torch.bool)},
+        >>> td = TensorDict({STATE_HISTORY: torch.zeros(2, 2, 10), IS_INIT: torch.ones(2, 1, dtype=torch.bool)},
         ...                 batch_size=[2])
         >>> actor(td)[ACTION].shape
         torch.Size([2, 4])

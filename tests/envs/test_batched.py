@@ -1,4 +1,4 @@
-"""TabletopBatchEnv: N simulators in one env, element for element the single env."""
+"""SkillBatchEnv over the tabletop suite: N simulators in one env, element for element the single env."""
 
 from __future__ import annotations
 

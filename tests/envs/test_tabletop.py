@@ -97,7 +97,7 @@ def test_expert_through_transformed_env():
     env.append_transform(InitTracker())
     td = env.rollout(env.base_env.skill.horizon, policy=make_expert(env, seed=0))
     assert td["next", keys.SUCCESS][-1].item()
-    with pytest.raises(TypeError, match="TabletopEnv"):
+    with pytest.raises(TypeError, match="SkillEnv"):
         make_expert(object())
 
 
