@@ -12,12 +12,15 @@ overrides are applied on top of it.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from omegaconf import MISSING, OmegaConf  # noqa: F401  (MISSING re-exported for users)
+
+# The errors and checks live in a leaf module (no import cycle can form through them); re-exported.
+from ppl_rl.errors import ConfigError, check_choice, check_float, check_int, config_error  # noqa: F401
+from ppl_rl.policy_config import DiffusionSettings
 
 #: Methods of the comparison (Yao et al., CVPR 2025, section 4; one strategy each in
 #: :mod:`ppl_rl.lifelong.strategies`, whose table says what each trains).
@@ -64,8 +67,8 @@ UNFREEZE_PARTS: tuple[str, ...] = ("state_encoder", "text_proj", "cond_encoder",
 #: marked are :func:`lifelong_only_keys`.
 LIFELONG_ONLY: dict[str, Any] = {"lifelong_only": True}
 #: Field metadata of a ``policy.*`` setting that is not a
-#: :class:`~ppl_rl.modules.actor.DiffusionPolicyConfig` field (the data or the trainer reads it);
-#: every other ``policy.*`` setting is one, under the same name (:func:`policy_module_settings`).
+#: :class:`~ppl_rl.policy_config.DiffusionSettings` field (the data or the trainer reads it);
+#: every other ``policy.*`` setting is one, inherited (:func:`policy_module_settings`).
 OUTSIDE_POLICY_MODULE: dict[str, Any] = {"outside_policy_module": True}
 
 
@@ -93,23 +96,20 @@ class DataConfig:
 
 
 @dataclass
-class PolicyConfig:
+class PolicyConfig(DiffusionSettings):
     """The policy's settings (``policy.*``).
 
-    Each is the :class:`~ppl_rl.modules.actor.DiffusionPolicyConfig` field of the same name, with
-    the same checks (:func:`~ppl_rl.modules.actor.check_policy_settings`), except those marked
-    :data:`OUTSIDE_POLICY_MODULE` (read by the data pipeline or the trainer). The defaults here are
-    the recipe's and win in every run; two differ from the module's own defaults, which serve
-    direct users of :class:`~ppl_rl.modules.actor.DiffusionPolicy` (Diffusion Policy's): ``dropout``
-    (0.0 here, 0.1 there) and ``prediction_type`` (``sample`` here, ``epsilon`` there).
+    The diffusion policy's own settings are inherited from
+    :class:`~ppl_rl.policy_config.DiffusionSettings`, the class
+    :class:`~ppl_rl.modules.actor.DiffusionPolicyConfig` derives from, and checked by the same
+    :func:`~ppl_rl.modules.actor.check_policy_settings`; the fields declared here and marked
+    :data:`OUTSIDE_POLICY_MODULE` are read by the data pipeline or the trainer. The defaults here
+    are the recipe's and win in every run; two differ from the module's own defaults, which serve
+    direct users of :class:`~ppl_rl.modules.actor.DiffusionPolicy` (Diffusion Policy's), and are
+    set again here: ``dropout`` (0.0 here, 0.1 there) and ``prediction_type`` (``sample`` here,
+    ``epsilon`` there).
     """
 
-    n_obs_steps: int = 2
-    horizon: int = 16
-    n_action_steps: int = 8
-    n_layers: int = 4
-    n_heads: int = 4
-    d_model: int = 128
     dropout: float = 0.0
     #: The policy reads the agent-view image history (a spatial-softmax conv encoder, one token
     #: per observation step) besides the state.
@@ -118,8 +118,6 @@ class PolicyConfig:
     #: included) or ``proprio`` (the suite's proprioception only: gripper position and width on
     #: the tabletop); ``proprio`` with ``use_image=true`` is the paper's observation.
     state: str = field(default="privileged", metadata=OUTSIDE_POLICY_MODULE)
-    num_train_timesteps: int = 100
-    num_inference_steps: int = 10
     #: What the denoiser predicts: ``sample`` (the clean action chunk) or ``epsilon`` (the noise).
     #: ``sample`` by measurement (docs/LEARNING.md): one skill from scratch, batch 64, success
     #: 0.85 against 0.25 for ``epsilon`` after 3000 steps.
@@ -196,7 +194,7 @@ class TrainConfig:
     #: Learning rate of every parameter a lifelong stage trains (the whole backbone for
     #: ``sequential``/``er``, the new adapter for ``lora``, the new components for PPL), for every
     #: method. ``None``: the method's own, :data:`LIFELONG_LR` (``lr_backbone`` for the others),
-    #: resolved by :func:`load_config`.
+    #: resolved by :func:`load_config` (:func:`resolve_lifelong_lr`).
     lr_lifelong: float | None = field(default=None, metadata=LIFELONG_ONLY)
     #: ``ppl_alg1`` only: learning rate of the backbone, which that variant trains in lifelong
     #: stages beside the new components (Algorithm 1: "update p and model parameters").
@@ -293,90 +291,6 @@ PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
 }
 
 
-class ConfigError(ValueError):
-    """A setting the user gave is invalid: its message is one line, ``key=value: what is valid``.
-
-    A ``ValueError`` so that callers that caught the old errors keep working; the recipes report
-    it as ``error: <message>`` and exit with status 2 (:func:`ppl_rl.cli.run_cli`).
-    """
-
-
-def _show(value: Any) -> str:
-    """A value as it would be written on the command line (``[a,b]``, ``null``)."""
-    if OmegaConf.is_config(value):
-        value = OmegaConf.to_container(value)
-    if isinstance(value, (list, tuple)):
-        return "[" + ",".join(_show(v) for v in value) + "]"
-    return "null" if value is None else str(value)
-
-
-def config_error(key: str, value: Any, what: str) -> ConfigError:
-    """The :class:`ConfigError` for ``key=value``; ``what`` says what is valid (one line).
-
-    Example:
-        >>> str(config_error("train.batch_size", 0, "must be an integer >= 1"))
-        'train.batch_size=0: must be an integer >= 1'
-    """
-    # One line whatever ``what`` holds: a message spread over lines would be cut by the caller.
-    what = " ".join(str(what).split())
-    return ConfigError(f"{key}={_show(value)}: {what}")
-
-
-def check_choice(key: str, value: Any, valid: Sequence[str], what: str | None = None) -> None:
-    """Raises :class:`ConfigError` unless ``value`` is one of ``valid``.
-
-    Args:
-        key: the dotted key, for the message.
-        value: the value given.
-        valid: the accepted values.
-        what: the noun in the message (default: the last part of ``key``).
-    """
-    if value not in valid:
-        noun = what or key.rsplit(".", 1)[-1]
-        raise config_error(key, value, f"unknown {noun}; valid: {', '.join(map(str, valid))}")
-
-
-def check_int(key: str, value: Any, lo: int, hi: int | None = None, hi_name: str | None = None) -> None:
-    """Raises :class:`ConfigError` unless ``value`` is an integer in ``[lo, hi]``.
-
-    Args:
-        key: the dotted key, for the message.
-        value: the value given.
-        lo: the smallest valid value.
-        hi: the largest valid value (``None``: no bound).
-        hi_name: how to name ``hi`` in the message (``"eval.episodes=2"``; default: the number).
-    """
-    ok = isinstance(value, int) and not isinstance(value, bool)
-    ok = ok and value >= lo and (hi is None or value <= hi)
-    if not ok:
-        bound = f">= {lo}" if hi is None else f"in [{lo}, {hi_name or hi}]"
-        raise config_error(key, value, f"must be an integer {bound}")
-
-
-def check_float(key: str, value: Any, lo: float, hi: float | None = None, lo_open: bool = False,
-                hi_open: bool = False) -> None:
-    """Raises :class:`ConfigError` unless ``value`` is a finite number in the given interval.
-
-    Args:
-        key: the dotted key, for the message.
-        value: the value given.
-        lo: the lower bound.
-        hi: the upper bound (``None``: none).
-        lo_open: exclude ``lo`` itself (a learning rate must be > 0).
-        hi_open: exclude ``hi`` itself (an EMA decay of 1 never moves).
-    """
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    ok = ok and (value > lo if lo_open else value >= lo)
-    if hi is not None:
-        ok = ok and (value < hi if hi_open else value <= hi)
-    if not ok:
-        if hi is None:
-            bound = f"{'>' if lo_open else '>='} {lo:g}"
-        else:
-            bound = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-        raise config_error(key, value, f"must be a number {bound}")
-
-
 def check_skills(key: str, suite: Any, names: Sequence[str]) -> None:
     """Raises :class:`ConfigError` unless every name is a skill of ``suite``, each given once.
 
@@ -455,53 +369,19 @@ def check_demo_settings(d: Any, prefix: str = "data.") -> None:
     check_choice(f"{prefix}flow_backend", d.flow_backend, FLOW_BACKENDS, what="flow backend")
 
 
-def validate_config(cfg: Config) -> None:
-    """Checks every setting of ``cfg``: choices, ranges, consistency, and what this machine offers.
+def resolve_skills(d: DataConfig, suite: Any) -> tuple[list[str], list[str]]:
+    """The run's pre-training and lifelong skills: ``data.*_skills``, else the suite's split.
 
-    Run by :func:`load_config`, so that a bad value is refused before any work (no run folder, no
-    demos, no training), not deep inside a library call hours later.
+    The one resolver of the skill lists (:func:`validate_config` and the stage loop, through
+    :func:`ppl_rl.lifelong.data.run_skills`).
 
     Args:
-        cfg: a merged configuration (``train.lr_lifelong`` may still be ``None``).
+        d: the run's :class:`DataConfig`.
+        suite: a :class:`~ppl_rl.envs.Suite`.
 
     Raises:
-        ConfigError: the first invalid setting, as ``key=value: what is valid``.
-
-    Example:
-        >>> validate_config(load_config(["profile=smoke"]))
+        ConfigError: an unknown or repeated skill, or a skill in both lists.
     """
-    # Each list of valid values comes from the module that acts on the value; they are imported
-    # here, not at the top, because this module is imported by everything and they are not light.
-    from ppl_rl.data.dataset import ACTION_LABELS
-    from ppl_rl.envs import get_suite
-    from ppl_rl.loggers import LOGGER_KINDS, _WANDB_MODES
-    from ppl_rl.modules.actor import check_policy_settings
-    from ppl_rl.modules.attention import PROMPT_PLACEMENTS
-    from ppl_rl.modules.prompt_pool import NEW_COMPONENT_INITS, POOL_MODES
-    from ppl_rl.modules.query import QUERY_TYPES
-    from ppl_rl.modules.text import TEXT_ENCODERS
-
-    # --- names
-    check_choice("method", cfg.method, METHODS)
-    check_choice("profile", cfg.profile, PROFILES)
-    check_choice("logger", cfg.logger, LOGGER_KINDS)
-    check_choice("wandb_mode", cfg.wandb_mode, (*_WANDB_MODES, "dryrun"), what="wandb mode")
-    check_choice("text_encoder", cfg.text_encoder, TEXT_ENCODERS, what="text encoder")
-    check_int("seed", cfg.seed, 0)
-    if cfg.device != "cpu":
-        _check_device(cfg.device)
-
-    # --- env
-    e = cfg.env
-    check_env_config(e)
-
-    # --- data
-    d = cfg.data
-    check_int("data.pretrain_episodes", d.pretrain_episodes, 1)
-    check_int("data.lifelong_episodes", d.lifelong_episodes, 1)
-    check_demo_settings(d)
-    check_choice("data.action_label", d.action_label, list(ACTION_LABELS), what="action label")
-    suite = get_suite(e.suite)
     check_skills("data.pretrain_skills", suite, list(d.pretrain_skills))
     check_skills("data.lifelong_skills", suite, list(d.lifelong_skills))
     # An empty list means the suite's split, so the overlap is between the lists actually used.
@@ -514,16 +394,89 @@ def validate_config(cfg: Config) -> None:
             raise config_error("data.lifelong_skills", life, f"skills {overlap} are also pre-training skills")
         raise config_error("data.pretrain_skills", pre,
                            f"skills {overlap} are also lifelong skills of the suite")
+    return pre, life
 
-    # --- policy: the module's own checks, then the settings the data and the trainer read
-    p = cfg.policy
+
+def resolve_lifelong_lr(cfg: Config) -> float:
+    """The learning rate of what a lifelong stage trains: ``train.lr_lifelong`` if set, else the
+    method's :data:`LIFELONG_LR`, else ``train.lr_backbone``.
+
+    The one resolver of it: :func:`load_config` stores its value (so that a run's ``config.json``
+    names the rate it used) and the strategies read it through here.
+    """
+    lr = cfg.train.lr_lifelong
+    return LIFELONG_LR.get(cfg.method, cfg.train.lr_backbone) if lr is None else lr
+
+
+def validate_config(cfg: Config) -> None:
+    """Checks every setting of ``cfg``: choices, ranges, consistency, and what this machine offers.
+
+    Run by :func:`load_config`, so that a bad value is refused before any work (no run folder, no
+    demos, no training), not deep inside a library call hours later. One check per section, in
+    the order of :class:`Config`.
+
+    Args:
+        cfg: a merged configuration (``train.lr_lifelong`` may still be ``None``).
+
+    Raises:
+        ConfigError: the first invalid setting, as ``key=value: what is valid``.
+
+    Example:
+        >>> validate_config(load_config(["profile=smoke"]))
+    """
+    # Each list of valid values comes from the module that acts on the value; they are imported
+    # in the section checks, not at the top, because this module is imported by everything and
+    # they are not light.
+    from ppl_rl.envs import get_suite
+
+    check_run_settings(cfg)
+    check_env_config(cfg.env)
+    suite = get_suite(cfg.env.suite)
+    check_data_config(cfg.data, suite)
+    check_policy_config(cfg.policy, suite, cfg.env.suite)
+    check_prompt_config(cfg.prompt, cfg.method)
+    check_baseline_config(cfg.baseline)
+    check_train_config(cfg.train)
+    check_eval_config(cfg.eval)
+
+
+def check_run_settings(cfg: Config) -> None:
+    """Checks the top-level settings of a run (method, profile, logger, text encoder, seed, device)."""
+    from ppl_rl.loggers import LOGGER_KINDS, _WANDB_MODES
+    from ppl_rl.modules.text import TEXT_ENCODERS
+
+    check_choice("method", cfg.method, METHODS)
+    check_choice("profile", cfg.profile, PROFILES)
+    check_choice("logger", cfg.logger, LOGGER_KINDS)
+    check_choice("wandb_mode", cfg.wandb_mode, (*_WANDB_MODES, "dryrun"), what="wandb mode")
+    check_choice("text_encoder", cfg.text_encoder, TEXT_ENCODERS, what="text encoder")
+    check_int("seed", cfg.seed, 0)
+    if cfg.device != "cpu":
+        _check_device(cfg.device)
+
+
+def check_data_config(d: DataConfig, suite: Any) -> None:
+    """Checks ``data.*`` of a run on ``suite``: episode counts, demo settings, labels, skills."""
+    from ppl_rl.data.dataset import ACTION_LABELS
+
+    check_int("data.pretrain_episodes", d.pretrain_episodes, 1)
+    check_int("data.lifelong_episodes", d.lifelong_episodes, 1)
+    check_demo_settings(d)
+    check_choice("data.action_label", d.action_label, list(ACTION_LABELS), what="action label")
+    resolve_skills(d, suite)
+
+
+def check_policy_config(p: PolicyConfig, suite: Any, suite_name: str) -> None:
+    """Checks ``policy.*``: the module's own checks, then the settings the data and the trainer read."""
+    from ppl_rl.modules.actor import check_policy_settings
+
     check_policy_settings(p, prefix="policy.")
     check_choice("policy.state_bounds", p.state_bounds, ("data_or_env", "data", "env"),
                  what="state normalisation range")
     check_float("policy.ema_decay", p.ema_decay, 0.0, 1.0, hi_open=True)
     check_choice("policy.state", p.state, POLICY_STATES, what="policy state")
     if p.state == "proprio" and suite.proprio_dims is None:
-        raise config_error("policy.state", p.state, f"suite {e.suite!r} does not name its proprioceptive dimensions")
+        raise config_error("policy.state", p.state, f"suite {suite_name!r} does not name its proprioceptive dimensions")
     check_choice("policy.state_encoder", p.state_encoder, STATE_ENCODERS, what="state encoder")
     if p.state_encoder == "entity":
         from ppl_rl.envs.entities import state_entities
@@ -531,11 +484,16 @@ def validate_config(cfg: Config) -> None:
         if p.state != "privileged":
             raise config_error("policy.state_encoder", p.state_encoder,
                                f"reads the privileged state's entities, not policy.state={p.state}")
-        if state_entities(e.suite) is None:
-            raise config_error("policy.state_encoder", p.state_encoder, f"suite {e.suite!r} names no state entities")
+        if state_entities(suite_name) is None:
+            raise config_error("policy.state_encoder", p.state_encoder, f"suite {suite_name!r} names no state entities")
 
-    # --- prompt
-    q = cfg.prompt
+
+def check_prompt_config(q: PromptConfig, method: str) -> None:
+    """Checks ``prompt.*`` (``method``: the run's, which ``prompt.unfreeze`` must apply to)."""
+    from ppl_rl.modules.attention import PROMPT_PLACEMENTS
+    from ppl_rl.modules.prompt_pool import NEW_COMPONENT_INITS, POOL_MODES
+    from ppl_rl.modules.query import QUERY_TYPES
+
     if not (isinstance(q.prompt_length, int) and q.prompt_length >= 2 and q.prompt_length % 2 == 0):
         raise config_error("prompt.prompt_length", q.prompt_length,
                            "must be an even integer >= 2 (key and value halves)")
@@ -549,9 +507,9 @@ def validate_config(cfg: Config) -> None:
         if part not in UNFREEZE_PARTS:
             raise config_error("prompt.unfreeze", q.unfreeze,
                                f"unknown part {part!r}; valid: {', '.join(UNFREEZE_PARTS)}")
-    if q.unfreeze and (not cfg.method.startswith("ppl") or cfg.method == "ppl_alg1"):
+    if q.unfreeze and (not method.startswith("ppl") or method == "ppl_alg1"):
         raise config_error("prompt.unfreeze", q.unfreeze,
-                           f"only the PPL methods that freeze the backbone read it, not method={cfg.method}")
+                           f"only the PPL methods that freeze the backbone read it, not method={method}")
     modes = ", ".join(POOL_MODES)
     if not q.modes:
         raise config_error("prompt.modes", q.modes, f"must name at least one of {modes}")
@@ -559,8 +517,9 @@ def validate_config(cfg: Config) -> None:
         if mode not in POOL_MODES:
             raise config_error("prompt.modes", q.modes, f"unknown mode {mode!r}; valid: {modes}")
 
-    # --- baselines
-    b = cfg.baseline
+
+def check_baseline_config(b: BaselineConfig) -> None:
+    """Checks ``baseline.*``."""
     check_int("baseline.lora_rank", b.lora_rank, 1)
     check_choice("baseline.lora_targets", b.lora_targets, LORA_TARGETS, what="LoRA target set")
     check_int("baseline.moe_experts", b.moe_experts, 1)
@@ -568,8 +527,9 @@ def validate_config(cfg: Config) -> None:
     check_int("baseline.er_episodes_per_skill", b.er_episodes_per_skill, 1)
     check_float("baseline.er_replay_fraction", b.er_replay_fraction, 0.0, 1.0)
 
-    # --- training
-    t = cfg.train
+
+def check_train_config(t: TrainConfig) -> None:
+    """Checks ``train.*`` (``train.lr_lifelong`` may be ``None``: the method's own)."""
     check_int("train.batch_size", t.batch_size, 1)
     check_int("train.pretrain_steps", t.pretrain_steps, 1)
     check_int("train.lifelong_steps", t.lifelong_steps, 1)
@@ -583,8 +543,9 @@ def validate_config(cfg: Config) -> None:
     # 0 would not switch clipping off: clip_grad_norm_ would scale every gradient to zero.
     check_float("train.grad_clip", t.grad_clip, 0.0, lo_open=True)
 
-    # --- evaluation
-    v = cfg.eval
+
+def check_eval_config(v: EvalConfig) -> None:
+    """Checks ``eval.*``."""
     check_int("eval.episodes", v.episodes, 1)
     check_int("eval.seed", v.seed, 0)
     check_int("eval.checkpoints_per_stage", v.checkpoints_per_stage, 1)
@@ -676,7 +637,8 @@ def policy_state_dims(cfg: Config) -> list[int] | None:
 
 def policy_module_settings(policy: PolicyConfig) -> dict[str, Any]:
     """The ``policy.*`` settings that are :class:`~ppl_rl.modules.actor.DiffusionPolicyConfig`
-    fields, by name (all but those marked :data:`OUTSIDE_POLICY_MODULE`).
+    fields, by name: those of :class:`~ppl_rl.policy_config.DiffusionSettings` (all but those
+    marked :data:`OUTSIDE_POLICY_MODULE`).
 
     ``DiffusionPolicyConfig(state_dim=..., action_dim=..., text_dim=..., **policy_module_settings(p))``
     builds the run's policy config; a ``policy.*`` setting that is neither marked nor a module
@@ -687,8 +649,7 @@ def policy_module_settings(policy: PolicyConfig) -> dict[str, Any]:
         >>> settings["d_model"], "ema_decay" in settings
         (64, False)
     """
-    return {f.name: getattr(policy, f.name) for f in dataclasses.fields(PolicyConfig)
-            if not f.metadata.get("outside_policy_module")}
+    return {f.name: getattr(policy, f.name) for f in dataclasses.fields(DiffusionSettings)}
 
 
 def _override_key(item: str) -> str:
@@ -753,7 +714,7 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
         raise _merge_error(err, overrides) from err
     if cfg.train.lr_lifelong is None:
         # Stored resolved, so that a run's config.json names the learning rate it used.
-        cfg.train.lr_lifelong = LIFELONG_LR.get(cfg.method, cfg.train.lr_backbone)
+        cfg.train.lr_lifelong = resolve_lifelong_lr(cfg)  # type: ignore[arg-type]
     validate_config(cfg)  # type: ignore[arg-type]
     return cfg  # type: ignore[return-value]
 

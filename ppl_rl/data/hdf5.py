@@ -76,7 +76,6 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from ppl_rl.config import ConfigError, DataConfig
 from ppl_rl.data.collect import flow_of_episode
 from ppl_rl.data.storage import (
     FORMAT_NAME,
@@ -88,6 +87,7 @@ from ppl_rl.data.storage import (
     open_demo_folder,
     skill_dir,
 )
+from ppl_rl.errors import ConfigError
 from ppl_rl.fileio import sha256_file
 from ppl_rl.keys import ACTION, EXPERT_ACTION, FLOW, IMAGE, SKILL_ID, STATE
 
@@ -108,6 +108,10 @@ DEFAULT_IMAGE_KEY = "agentview_rgb"
 DEFAULT_STATE_KEY = "state"
 #: Flow backends :func:`~ppl_rl.data.collect.flow_of_episode` runs (RAFT needs a model object).
 IMPORT_FLOW_BACKENDS = ("dis", "farneback")
+#: The backend of an import that names none the import runs: the run configuration's default
+#: (``ppl_rl.config.DataConfig.flow_backend``, equal by test), written here so that this module does
+#: not import the run configuration (which imports the data package to validate).
+DEFAULT_FLOW_BACKEND = "dis"
 #: Meta fields :class:`~ppl_rl.data.storage.DemoWriter` sets itself.
 _WRITER_FIELDS = ("format", "format_version", "ppl_rl_version", "n_episodes", "n_steps", "episode_lengths",
                   "storage", "files", "checksum")
@@ -625,7 +629,7 @@ def import_hdf5(
         image_size: resize images to ``image_size`` x ``image_size`` (OpenCV area interpolation) when
             they are of another size. Default ``None``: keep the file's size.
         flow_backend: optical-flow backend (``"dis"``, ``"farneback"``). Default ``None``: the backend
-            recorded by :func:`export_hdf5`, else :attr:`ppl_rl.config.DataConfig.flow_backend`. A
+            recorded by :func:`export_hdf5`, else :data:`DEFAULT_FLOW_BACKEND`. A
             flow stored by the export is re-used when the backend and the image size are unchanged.
         skill_index: the stored ``SKILL_ID``. Default ``None``: the per-step ids of an export, else
             the skill's index in ``suite`` when ``suite`` is registered and holds ``skill``, else 0.
@@ -701,7 +705,7 @@ def import_hdf5(
         recorded_backend = recorded.get("env", {}).get("flow_backend")
         backend = flow_backend or recorded_backend
         if backend not in IMPORT_FLOW_BACKENDS:
-            backend = DataConfig.flow_backend
+            backend = DEFAULT_FLOW_BACKEND
         explicit_index = skill_index is not None
         if skill_index is None and not (record is not None and plan.skill_ids):
             if "skill_index" in recorded:

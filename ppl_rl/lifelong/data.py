@@ -12,25 +12,19 @@ from typing import Any
 import torch
 
 from ppl_rl import keys
-from ppl_rl.config import Config, policy_state_dims
+from ppl_rl.config import Config, policy_state_dims, resolve_skills
 from ppl_rl.seeds import DATASET_SEED_FACTOR, PROBE_SEED
 
 
 def run_skills(cfg: Config, suite: Any) -> tuple[list[str], list[str]]:
-    """The run's pre-training and lifelong skills: ``data.*_skills``, else the suite's.
+    """The run's pre-training and lifelong skills: ``data.*_skills``, else the suite's
+    (:func:`ppl_rl.config.resolve_skills`, the one resolver, which :func:`~ppl_rl.config.load_config`
+    has already run on the same settings).
 
     Raises:
-        KeyError: an unknown skill; the message lists the valid ones.
-        ValueError: a skill in both lists.
+        ConfigError: an unknown or repeated skill, or a skill in both lists.
     """
-    pretrain = list(cfg.data.pretrain_skills) or list(suite.pretrain_skills)
-    lifelong = list(cfg.data.lifelong_skills) or list(suite.lifelong_skills)
-    for name in pretrain + lifelong:
-        suite.skill(name)  # unknown skill: error listing the valid ones
-    overlap = set(pretrain) & set(lifelong)
-    if overlap:
-        raise ValueError(f"skills {sorted(overlap)} are both pre-training and lifelong skills")
-    return pretrain, lifelong
+    return resolve_skills(cfg.data, suite)
 
 
 class SkillData:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import KW_ONLY, asdict, dataclass
 from typing import Any
 
 import torch
@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from torchrl.modules import MultiStepActorWrapper
 
-from ppl_rl.config import ConfigError, check_choice, check_float, check_int, config_error
+from ppl_rl.errors import ConfigError, check_choice, check_float, check_int, config_error
 from ppl_rl.keys import (
     ACTION,
     ACTION_CHUNK,
@@ -50,6 +50,7 @@ from ppl_rl.modules.attention import PROMPT_PLACEMENTS
 from ppl_rl.modules.encoders import EntityStateEncoder, ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
 from ppl_rl.modules.transformer import PROMPT_TARGETS, PromptDiT
+from ppl_rl.policy_config import DiffusionSettings
 
 __all__ = ["EMA", "PREDICTION_TYPES", "ChunkDiffusionActor", "DiffusionChunkPlanner", "DiffusionPolicy",
            "DiffusionPolicyConfig", "check_policy_settings"]
@@ -64,7 +65,7 @@ def check_policy_settings(c: Any, prefix: str = "") -> None:
     """Checks the policy settings an experiment sets (``policy.*``): the one copy of these checks.
 
     Run by :class:`DiffusionPolicyConfig` on itself and by :func:`ppl_rl.config.validate_config`
-    on the experiment's ``policy`` settings, which are the same fields under the same names.
+    on the experiment's ``policy`` settings: both are :class:`~ppl_rl.policy_config.DiffusionSettings`.
 
     Args:
         c: a :class:`DiffusionPolicyConfig` or a :class:`ppl_rl.config.PolicyConfig`.
@@ -92,18 +93,19 @@ def check_policy_settings(c: Any, prefix: str = "") -> None:
 
 
 @dataclass
-class DiffusionPolicyConfig:
+class DiffusionPolicyConfig(DiffusionSettings):
     """Settings of :class:`DiffusionPolicy`.
 
     The defaults are Diffusion Policy's transformer recipe (Chi et al., RSS 2023: 2 observation
     steps, chunks of 16 with 8 executed, 100 DDPM steps, squared-cosine betas, epsilon
     prediction, dropout 0.1) at a CPU-sized width. The fields an experiment sets (``n_obs_steps``,
     ``horizon``, ``n_action_steps``, ``d_model``, ``n_layers``, ``n_heads``, ``dropout``,
-    ``num_train_timesteps``, ``num_inference_steps``, ``prediction_type``) are its ``policy.*``
-    settings under the same names (:func:`ppl_rl.config.policy_module_settings`), checked by the
-    same :func:`check_policy_settings`. A run takes the experiment's defaults
-    (:class:`ppl_rl.config.PolicyConfig`), two of which differ from these: dropout 0.0 and
-    ``sample`` prediction (chosen by measurement, docs/LEARNING.md).
+    ``num_train_timesteps``, ``num_inference_steps``, ``prediction_type``) are inherited from
+    :class:`~ppl_rl.policy_config.DiffusionSettings`, which the run's ``policy`` section
+    (:class:`ppl_rl.config.PolicyConfig`) derives from too; checked by
+    :func:`check_policy_settings`. A run takes the experiment's defaults, two of which differ from
+    these: dropout 0.0 and ``sample`` prediction (chosen by measurement, docs/LEARNING.md). The
+    fields added here are keyword-only.
 
     Args:
         state_dim: state width ``S``.
@@ -146,16 +148,10 @@ class DiffusionPolicyConfig:
         3
     """
 
+    _: KW_ONLY
     state_dim: int
     action_dim: int
     text_dim: int = 0
-    n_obs_steps: int = 2
-    horizon: int = 16
-    n_action_steps: int = 8
-    d_model: int = 128
-    n_layers: int = 4
-    n_heads: int = 4
-    dropout: float = 0.1
     causal: bool = True
     ffn: str = "mlp"
     n_experts: int = 8
@@ -163,10 +159,7 @@ class DiffusionPolicyConfig:
     image_shape: tuple[int, int, int] | None = None
     n_keypoints: int = 32
     state_norm: str = "min_max"
-    num_train_timesteps: int = 100
-    num_inference_steps: int = 10
     beta_schedule: str = "squaredcos_cap_v2"
-    prediction_type: str = "epsilon"
     clip_sample: bool = True
     prompt_placement: str = "pre_proj"
     prompt_targets: str = "self"
