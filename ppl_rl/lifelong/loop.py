@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
@@ -34,7 +35,7 @@ from ppl_rl.lifelong import report
 from ppl_rl.lifelong.data import SkillData, run_skills
 from ppl_rl.lifelong.evaluator import StageEvaluator
 from ppl_rl.lifelong.pretraining import copy_pretraining
-from ppl_rl.lifelong.strategies import Strategy, make_strategy, strategy_class
+from ppl_rl.lifelong.strategies import ParamGroups, Strategy, TrainingData, make_strategy, strategy_class
 from ppl_rl.lifelong.trainer import PhaseTrainer
 from ppl_rl.rundir import default_run_dir
 from ppl_rl.seeds import phase_seed
@@ -173,23 +174,19 @@ class LifelongExperiment:
             return self._results(pre_eval, stages, stage_evals, t_start) if ctx.is_main else None
         if s.lifelong:
             s.learned(pre_ds)
-            for k, skill in enumerate(self.lifelong_skills, start=1):
-                name, sid = f"stage{k}", self.skill_ids[skill]
-                torch.manual_seed(phase_seed(cfg.seed, k))
-                current = self.data.dataset(skill)
-                groups = s.setup_stage(k, skill, sid, data=current)
-                s.register_skill(skill, sid)
-                n_params = s.trainable_parameters()
-                if trainer.finished(name):
-                    phase = trainer.load_final(name, s)
-                else:
-                    phase = self._train_stage(k, skill, groups, current)
-                s.learned([current])
-                earlier = self.pretrain_skills + self.lifelong_skills[: k - 1]
-                stage_evals.append(ctx.on_main(lambda name=name, earlier=earlier: run.journaled(
-                    f"{name}/eval", lambda: {m: {sk: ev.entry(sk, m, name) for sk in earlier} for m in s.eval_modes()})))
-                if ctx.is_main:
-                    stages.append(report.stage_entry(k, [skill], n_params, phase, s.stage_facts()))
+        for k, skill, groups, current in self._lifelong_stages(s, with_data=True):
+            name = f"stage{k}"
+            n_params = s.trainable_parameters()
+            if trainer.finished(name):
+                phase = trainer.load_final(name, s)
+            else:
+                phase = self._train_stage(k, skill, groups, current)
+            s.learned([current])
+            earlier = self.pretrain_skills + self.lifelong_skills[: k - 1]
+            stage_evals.append(ctx.on_main(lambda name=name, earlier=earlier: run.journaled(
+                f"{name}/eval", lambda: {m: {sk: ev.entry(sk, m, name) for sk in earlier} for m in s.eval_modes()})))
+            if ctx.is_main:
+                stages.append(report.stage_entry(k, [skill], n_params, phase, s.stage_facts()))
 
         if not ctx.is_main:
             return None
@@ -201,6 +198,36 @@ class LifelongExperiment:
         report.write_outputs(self.path, results, self.logger, prompt_weights=weights,
                              prompt_query_type=s.prompt_query_type)
         return results
+
+    def _lifelong_stages(self, s: Strategy, with_data: bool, until: Callable[[int], bool] | None = None
+                         ) -> Iterator[tuple[int, str, ParamGroups, TrainingData | None]]:
+        """The lifelong stage sequence, the one copy of it (:meth:`run_all` and :meth:`restore`):
+        each stage ``k`` (1-based) with its skill, prepared for its weights, as
+        ``(k, skill, parameter groups, the skill's dataset or None)``.
+
+        Each stage's structure is set up (:meth:`~ppl_rl.lifelong.strategies.Strategy.setup_stage`)
+        and its skill registered before it is yielded; none for a method without lifelong stages.
+
+        Args:
+            s: the run's strategy, its pre-training skills registered.
+            with_data: the stage's training data, for training: the stage is seeded first
+                (``phase_seed(seed, k)``) and ``setup_stage`` reads the data. ``False``: structure
+                only (the weights are loaded next), no data, no seeding.
+            until: a stage ``k`` for which it is false ends the sequence before it is set up.
+        """
+        if not s.lifelong:
+            return
+        for k, skill in enumerate(self.lifelong_skills, start=1):
+            if until is not None and not until(k):
+                return
+            sid = self.skill_ids[skill]
+            current = None
+            if with_data:
+                torch.manual_seed(phase_seed(self.cfg.seed, k))
+                current = self.data.dataset(skill)
+            groups = s.setup_stage(k, skill, sid, data=current)
+            s.register_skill(skill, sid)
+            yield k, skill, groups, current
 
     def _results(self, pre_eval: dict, stages: list[dict], stage_evals: list[dict], t_start: float) -> dict:
         return report.run_results(self.cfg, self.text, self.strategy, self.pretrain_skills,
@@ -251,11 +278,8 @@ class LifelongExperiment:
         learned = list(self.pretrain_skills)
         for sk in learned:
             s.register_skill(sk, self.skill_ids[sk])
-        for k, skill in enumerate(self.lifelong_skills if s.lifelong else [], start=1):
-            if not self.trainer.finished(f"stage{k}") or (upto_stage is not None and k > upto_stage):
-                break
-            s.setup_stage(k, skill, self.skill_ids[skill])
-            s.register_skill(skill, self.skill_ids[skill])
+        ready = lambda k: self.trainer.finished(f"stage{k}") and (upto_stage is None or k <= upto_stage)  # noqa: E731
+        for k, skill, _, _ in self._lifelong_stages(s, with_data=False, until=ready):
             self.trainer.load_final(f"stage{k}", s)
             learned.append(skill)
         s.modules.eval()

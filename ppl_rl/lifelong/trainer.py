@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 from ppl_rl import distributed
 from ppl_rl.builders import make_optimizer, segment_bounds
 from ppl_rl.config import Config
-from ppl_rl.lifelong.strategies import ParamGroups, Strategy
+from ppl_rl.lifelong.strategies import ParamGroups, Strategy, TrainingData
 from ppl_rl.rundir import RunDir
 
 
@@ -86,7 +86,7 @@ class PhaseTrainer:
         self.ctx.barrier()
 
     # ------------------------------------------------------------------ training
-    def train(self, name: str, strategy: Strategy, groups: ParamGroups, sampler: Any, total_steps: int,
+    def train(self, name: str, strategy: Strategy, groups: ParamGroups, sampler: TrainingData, total_steps: int,
               eval_skill: str | None = None, evaluate: Callable[[str], dict] | None = None) -> dict:
         """Trains phase ``name`` in ``eval.checkpoints_per_stage`` segments, resuming a stopped one.
 
