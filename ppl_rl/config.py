@@ -254,7 +254,7 @@ class Config:
 
 
 #: Profile overrides, applied over the dataclass defaults (which are the ``default`` profile).
-#: ``default`` is sized by the learning curves of docs/LEARNING.md to finish in about half an hour on
+#: ``default`` is sized by the learning curves of docs/LEARNING.md to finish in about 40 minutes on
 #: a 2-core CPU (a training step at batch 64 about 60 ms; batched evaluation): batch 64, 10000
 #: pre-training steps (about 40 passes over each pre-training skill's windows) and 2000 steps per
 #: new skill, FWT checkpoints at half and end of each stage, 50 evaluation episodes per entry.

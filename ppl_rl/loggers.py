@@ -16,11 +16,9 @@ from typing import Any, Literal
 from torchrl.record.loggers import Logger
 from torchrl.record.loggers.csv import CSVLogger
 
-__all__ = ["LOGGER_KINDS", "METRIC_NAMESPACES", "NullLogger", "make_logger"]
+__all__ = ["LOGGER_KINDS", "NullLogger", "make_logger"]
 
 LOGGER_KINDS = ("wandb", "csv", "none")
-#: Namespaces recipes put their metric names under.
-METRIC_NAMESPACES = ("train/", "eval/", "time/")
 _WANDB_MODES = ("online", "offline", "disabled")
 
 

@@ -15,6 +15,17 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 RUN_FLAGS = {"overwrite": False, "resume": True, "quiet": False}
 
 
+def split_args(argv: list[str], keys) -> tuple[list[str], list[str]]:
+    """Splits ``key=value`` arguments into those whose key is one of ``keys`` and the others.
+
+    Returns:
+        ``(own, rest)``, each in the order given: a recipe's own arguments and those it passes on
+        (to :func:`parse_args`, or from there to :func:`~ppl_rl.config.load_config`).
+    """
+    own = [a for a in argv if a.partition("=")[0] in keys]
+    return own, [a for a in argv if a.partition("=")[0] not in keys]
+
+
 def parse_args(argv: list[str] | None = None, text_encoder: bool = True):
     """Splits ``argv`` into (config, run flags), refusing bad input before anything is created.
 
@@ -37,16 +48,13 @@ def parse_args(argv: list[str] | None = None, text_encoder: bool = True):
 
     argv = list(sys.argv[1:] if argv is None else argv)
     flags = dict(RUN_FLAGS)
-    rest = []
+    given, rest = split_args(argv, flags)
     with user_errors():
-        for item in argv:
+        for item in given:
             key, _, value = item.partition("=")
-            if key in flags:
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise config_error(key, value, "takes true or false")
-                flags[key] = value.lower() in ("true", "1")
-            else:
-                rest.append(item)
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise config_error(key, value, "takes true or false")
+            flags[key] = value.lower() in ("true", "1")
         cfg = load_config(rest)
         # Before logging is configured, so that the encoder's load is logged once: by the run.
         preflight(cfg, text_encoder=text_encoder)

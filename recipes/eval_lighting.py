@@ -37,9 +37,10 @@ def main(argv: list[str] | None = None) -> dict:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     own = {"lightings", "episodes", "overwrite_lighting", "upto_stage", "skills", "modes", "out"}
+    mine, rest = _common.split_args(argv, own)
     with user_errors():
-        extra = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in own])
-    cfg, flags = _common.parse_args([a for a in argv if a.split("=", 1)[0] not in own])
+        extra = OmegaConf.from_dotlist(mine)
+    cfg, flags = _common.parse_args(rest)
     lightings = list(extra.get("lightings", DEFAULT_LIGHTINGS))
     # Checked before the experiment is opened: opening a missing run folder would create it, and a
     # bad lighting would only be found after the policy was restored.

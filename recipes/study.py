@@ -39,9 +39,9 @@ def main(argv: list[str] | None = None) -> Path:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     study_keys = {"methods", "seeds", "out", "tag", "pretrain_dirs", "share_pretraining", "study.parallel"}
-    rest = [a for a in argv if a.split("=", 1)[0] not in study_keys]
+    mine, rest = _common.split_args(argv, study_keys)
     with user_errors():
-        study = OmegaConf.from_dotlist([a for a in argv if a.split("=", 1)[0] in study_keys])
+        study = OmegaConf.from_dotlist(mine)
         methods = list(study.get("methods", ["multitask", "moe", "sequential", "er", "lora", "ppl"]))
         try:
             seeds = [int(s) for s in study.get("seeds", [0])]
@@ -54,37 +54,39 @@ def main(argv: list[str] | None = None) -> Path:
     out = Path(study.get("out", "runs/study"))
     share = bool(study.get("share_pretraining", True))
     search = [out, *[Path(d) for d in study.get("pretrain_dirs", [])]]
+    # The grid, planned once: every (method, seed) and its run folder, in the order they run.
+    grid = [(method, seed, out / f"{method}_seed{seed}") for method in methods for seed in seeds]
     # Every run's configuration and paths are checked before the first run starts: a typo in the
     # last method must not surface hours later. pretrain_from is left out here: it names runs of
     # this study that do not exist yet; the loop below checks it again with the real value. The
     # text encoder depends on settings common to all runs, so it is loaded once.
-    for i, (method, seed) in enumerate((m, s) for m in methods for s in seeds):
-        run_dir = out / f"{method}_seed{seed}"
-        cfg, _ = _common.parse_args([*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}"],
-                                    text_encoder=(i == 0))
+    for i, (method, seed, run_dir) in enumerate(grid):
+        cfg, _ = _common.parse_args(_run_args(rest, method, seed, run_dir), text_encoder=(i == 0))
     if parallel > 1:
         with user_errors():
             from ppl_rl.launch import slot_environment
 
             for slot in range(parallel):  # more runs at a time than cores or GPUs: refused now
                 slot_environment(slot, parallel, cfg.device)
-        runs = _run_parallel(methods, seeds, rest, out, search if share else None, parallel, cfg.device)
+        runs = _run_parallel(grid, rest, out, search if share else None, parallel, cfg.device)
         return _report(runs, out, argv)
     runs = []
-    for method in methods:
-        for seed in seeds:
-            run_dir = out / f"{method}_seed{seed}"
-            extra = []
-            source = _pretraining_source(run_dir, method, seed, search) if share else None
-            if source is not None:
-                extra.append(f"pretrain_from={source}")
-            cfg, flags = _common.parse_args([*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}",
-                                             *extra], text_encoder=False)
-            exp = LifelongExperiment(cfg, resume=flags["resume"], overwrite=flags["overwrite"],
-                                     progress=not flags["quiet"])
-            runs.append(exp.run_all())
-            print(f"finished {method} seed {seed}: {exp.path}", flush=True)
+    for method, seed, run_dir in grid:
+        extra = []
+        source = _pretraining_source(run_dir, method, seed, search) if share else None
+        if source is not None:
+            extra.append(f"pretrain_from={source}")
+        cfg, flags = _common.parse_args([*_run_args(rest, method, seed, run_dir), *extra], text_encoder=False)
+        exp = LifelongExperiment(cfg, resume=flags["resume"], overwrite=flags["overwrite"],
+                                 progress=not flags["quiet"])
+        runs.append(exp.run_all())
+        print(f"finished {method} seed {seed}: {exp.path}", flush=True)
     return _report(runs, out, argv)
+
+
+def _run_args(rest: list[str], method: str, seed: int, run_dir: Path) -> list[str]:
+    """The overrides of one run of the grid: the study's shared ones, then its method, seed and folder."""
+    return [*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}"]
 
 
 def _report(runs: list[dict], out: Path, argv: list[str]) -> Path:
@@ -97,26 +99,25 @@ def _report(runs: list[dict], out: Path, argv: list[str]) -> Path:
     return report
 
 
-def _run_parallel(methods, seeds, rest, out: Path, search: list[Path] | None, parallel: int, device: str) -> list[dict]:
+def _run_parallel(grid: list[tuple[str, int, Path]], rest: list[str], out: Path, search: list[Path] | None,
+                  parallel: int, device: str) -> list[dict]:
     """The grid as subprocesses, ``parallel`` at a time (:func:`ppl_rl.launch.run_grid`)."""
     from ppl_rl.launch import PlannedRun, run_grid
     from ppl_rl.lifelong.strategies import pretraining_kin
     from ppl_rl.results import load_results
 
     planned: list[PlannedRun] = []
-    for method in methods:
-        for seed in seeds:
-            run_dir = out / f"{method}_seed{seed}"
-            run = PlannedRun(method, seed, run_dir, [*rest, f"method={method}", f"seed={seed}", f"run_dir={run_dir}"])
-            if search is not None:
-                run.pretrain_from = _pretraining_source(run_dir, method, seed, search)
-                if run.pretrain_from is None:  # a run of this grid, earlier in it, that pre-trains alike
-                    run.waits_for = next((q for q in planned if q.seed == seed and q.method in pretraining_kin(method)
-                                          and q.pretrain_from is None), None)
-                    run.pretrain_from = run.waits_for.run_dir if run.waits_for else None
-                else:  # the source may be a run of this grid that is not finished yet
-                    run.waits_for = next((q for q in planned if q.run_dir == run.pretrain_from), None)
-            planned.append(run)
+    for method, seed, run_dir in grid:
+        run = PlannedRun(method, seed, run_dir, _run_args(rest, method, seed, run_dir))
+        if search is not None:
+            run.pretrain_from = _pretraining_source(run_dir, method, seed, search)
+            if run.pretrain_from is None:  # a run of this grid, earlier in it, that pre-trains alike
+                run.waits_for = next((q for q in planned if q.seed == seed and q.method in pretraining_kin(method)
+                                      and q.pretrain_from is None), None)
+                run.pretrain_from = run.waits_for.run_dir if run.waits_for else None
+            else:  # the source may be a run of this grid that is not finished yet
+                run.waits_for = next((q for q in planned if q.run_dir == run.pretrain_from), None)
+        planned.append(run)
     run_grid(planned, parallel, device, script=Path(__file__).with_name("ppl_continual.py"), log_dir=out / "logs")
     return [load_results(r.run_dir / "results.json") for r in planned]
 

@@ -6,7 +6,7 @@ import datetime
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +32,6 @@ class CollectionSummary:
     attempts: int
     expert_success_rate: float
     seconds: float
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 def resolve_skills(suite, skills: str | Sequence[str]) -> list[str]:
