@@ -27,6 +27,7 @@ def test_lifelong_only_keys_are_the_marked_fields():
         "baseline.lora_rank", "baseline.er_episodes_per_skill", "baseline.er_replay_fraction",
         "train.lifelong_steps", "train.lr_lifelong", "train.lr_lifelong_backbone", "prompt.new_init",
         "eval.videos", "eval.n_envs", "eval.workers", "eval.test_episodes", "eval.test_seed",
+        "prompt.unfreeze", "baseline.lora_targets",
     )
     assert set(LIFELONG_ONLY_KEYS) == set(lifelong_only_keys()) == set(by_hand)
     assert len(LIFELONG_ONLY_KEYS) == len(by_hand)
@@ -37,7 +38,7 @@ def test_policy_settings_are_the_module_fields_of_the_same_name():
 
     module_fields = {f.name for f in dataclasses.fields(DiffusionPolicyConfig)}
     outside = {f.name for f in dataclasses.fields(PolicyConfig) if f.metadata.get("outside_policy_module")}
-    assert outside == {"use_image", "state", "state_bounds", "ema_decay"}
+    assert outside == {"use_image", "state", "state_bounds", "ema_decay", "state_encoder"}
     cfg = load_config(["profile=smoke", "policy.dropout=0.25"])
     settings = policy_module_settings(cfg.policy)
     assert set(settings) == {f.name for f in dataclasses.fields(PolicyConfig)} - outside
