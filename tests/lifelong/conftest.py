@@ -4,8 +4,10 @@ The ``smoke`` profile trains too little for any episode to succeed: every succes
 a wrong resume (``best_segment`` always 0), or an old skill that acts differently, is invisible in
 its results. :data:`FAST` adds, by overrides only, easy skills, more steps and evaluation episodes
 so that success rates are neither all 0 nor all 1 and the kept FWT checkpoint is not always the
-first. The runs are made once per test session (:func:`fast_run`) and shared by
-``test_resume.py`` and ``test_retention.py``.
+first. The runs are made once per test session (the ``fast`` fixture) and shared by
+``test_resume.py``, ``test_retention.py``, ``test_replay_old_skills.py``, ``test_study_parallel.py``
+and ``test_ddp_resume.py`` (its demos). One finished smoke-profile LoRA run (``smoke_lora``) is
+shared by ``test_loop.py`` and ``test_run_folders.py``.
 """
 
 from __future__ import annotations
@@ -24,23 +26,22 @@ ROOT = Path(__file__).resolve().parents[2]
 
 #: The fast configuration: the smoke model and budget scale, on the skills it learns in seconds
 #: (press_button, close_drawer: fixed or nearly fixed targets) at a higher backbone learning rate,
-#: with more steps and evaluation episodes. Measured on this 2-core CPU (seed 0; successes out of
-#: 8 episodes; ``time .venv/bin/python recipes/ppl_continual.py <FAST> method=<m> run_dir=...``
-#: with the demos collected, 8 + 6 episodes per skill, about 9 s once):
+#: with more steps and evaluation episodes. Measured on this 2-core CPU under load from other jobs
+#: (seed 0; successes out of 8 episodes; ``time .venv/bin/python recipes/ppl_continual.py <FAST>
+#: method=<m> run_dir=...`` with the demos collected, 8 + 6 episodes per skill):
 #:
 #: ====== ==================================  ==========================  ==========================  ======
 #: method pre-training press_button/close      FWT push_pot_handle (seg)   FWT open_drawer (seg)       wall
 #: ====== ==================================  ==========================  ==========================  ======
-#: lora   3 / 8 (backbone, shared with er)     1, 5 (best segment 1)       0, 0                        22 s
-#: er     (copied from lora: pretrain_from)    3, 0                        0, 0                        16 s
-#: ppl    4 / 6 (scoped)                       0, 0                        0, 0                        33 s
+#: lora   0 / 8, 1 / 8 (backbone, shared/er)   1, 2 (best segment 1)       0, 0                        22 s
+#: er     (copied from lora: pretrain_from)    0, 1 (best segment 1)       0, 0                        11 s
+#: ppl    0 / 8, 1 / 8 (scoped)                0, 1 (best segment 1)       0, 0                        30 s
 #: ====== ==================================  ==========================  ==========================  ======
 #:
-#: After the last stage, ER: close_drawer 3 (forgetting), push_pot_handle 6; PPL open mode:
-#: press_button 0, close_drawer 7 (scoped: as learned). PPL's new components alone learn no new
-#: skill at this scale (stage loss about 0.1 against 0.04 for LoRA; tried: 400 steps, m_new 4 or 8,
-#: lifelong lr 0.1 or 0.3): its FWT checkpoints stay 0, its pre-training skills succeed.
-#: Wall times above are with the machine's background jobs paused; under load they double.
+#: The earlier 600 pre-training and 200 lifelong steps gave more successes (lora 3 / 8 in
+#: pre-training) at twice the training steps; 400 and 100 at 6 episodes kept the first FWT
+#: checkpoint in every stage (nothing for a wrong resume of ``best_segment`` to change).
+#: ``test_resume.test_fast_config_is_informative`` checks that these runs stay informative.
 FAST = [
     "profile=smoke",
     "data.pretrain_skills=[press_button,close_drawer]",
@@ -48,8 +49,8 @@ FAST = [
     "data.pretrain_episodes=8",
     "data.lifelong_episodes=6",
     "train.batch_size=16",
-    "train.pretrain_steps=600",
-    "train.lifelong_steps=200",
+    "train.pretrain_steps=300",
+    "train.lifelong_steps=100",
     "train.lr_backbone=3e-3",
     "train.warmup_steps=20",
     "eval.episodes=8",
@@ -225,3 +226,33 @@ class FastRuns:
 @pytest.fixture(scope="session")
 def fast(tmp_path_factory) -> FastRuns:
     return FastRuns(tmp_path_factory.mktemp("fast"))
+
+
+
+#: The smoke runs made once per session: PPL (``test_loop.py``, ``test_replay_old_skills.py``) and
+#: LoRA with one video per entry (``test_loop.py``, ``test_run_folders.py``,
+#: ``test_replay_old_skills.py``, and the reference of ``test_study_parallel.py``).
+SMOKE_PPL = ["profile=smoke", "eval.episodes=2", "method=ppl"]
+SMOKE_LORA = ["profile=smoke", "eval.episodes=2", "method=lora", "eval.videos=1"]
+
+
+def _smoke_run(tmp_path_factory, name: str, args: list[str]) -> tuple[Path, dict]:
+    from ppl_rl.config import load_config
+    from ppl_rl.lifelong.loop import LifelongExperiment
+
+    run_dir = tmp_path_factory.mktemp(f"smoke_{name}") / "runs" / name
+    return run_dir, LifelongExperiment(load_config([*args, f"run_dir={run_dir}"]), progress=False).run_all()
+
+
+@pytest.fixture(scope="session")
+def smoke_ppl(tmp_path_factory) -> tuple[Path, dict]:
+    """``(run_dir, results)`` of a finished :data:`SMOKE_PPL` run in ``<tmp>/runs/ppl`` (its demos in
+    ``<tmp>/runs/demos``); ``results`` as ``run_all`` returned them. Tests read it, or copy it
+    before they change it (``test_loop.py`` restores what it damages)."""
+    return _smoke_run(tmp_path_factory, "ppl", SMOKE_PPL)
+
+
+@pytest.fixture(scope="session")
+def smoke_lora(tmp_path_factory) -> tuple[Path, dict]:
+    """``(run_dir, results)`` of a finished :data:`SMOKE_LORA` run, as :func:`smoke_ppl`."""
+    return _smoke_run(tmp_path_factory, "lora", SMOKE_LORA)

@@ -1,6 +1,8 @@
 """A 2-process run (torchrun, DDP over gloo) writes its results once, and resumes after a kill.
 
-The run is the fast LoRA configuration (``conftest.FAST``) at fewer steps. A 2-process run is
+The run is the fast LoRA configuration (``conftest.FAST``, its demos) at the smoke profile's steps
+and evaluation episodes: what is compared is bits (action digests, fingerprints), which a wrong
+resume or a second writer changes whatever the success rates. A 2-process run is
 compared with itself uninterrupted, not with one process: averaging the ranks' gradients sums in
 another order than one process does, so its weights differ in the last bits
 (``tests/test_distributed.py`` compares the two within float tolerance).
@@ -18,7 +20,9 @@ from ppl_rl.config import load_config
 from ppl_rl.lifelong.loop import LifelongExperiment
 from ppl_rl.results import entries_when_learned
 
-SHORTER = ["train.pretrain_steps=200", "train.lifelong_steps=100"]
+#: Still a kill in the middle of stage 1: after ``stage1/seg0`` come segment 1's steps, its
+#: evaluation and the kept checkpoint's test episodes before ``stage1/train``.
+SHORTER = ["train.pretrain_steps=40", "train.lifelong_steps=20", "eval.episodes=2"]
 
 
 def _args(fast, run_dir):

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import SMOKE_PPL
 
 from ppl_rl.config import ConfigError, load_config
 from ppl_rl.lifelong.loop import LifelongExperiment
@@ -39,14 +40,16 @@ def _comparable(results: dict) -> dict:
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("runs")
+def workdir(smoke_ppl) -> Path:
+    """The folder of the session's smoke PPL run (``<workdir>/ppl``, ``conftest.smoke_ppl``)."""
+    assert SMOKE_PPL == [*SMOKE, "method=ppl"] and smoke_ppl[0].name == "ppl"
+    return smoke_ppl[0].parent
 
 
 @pytest.fixture(scope="module")
-def ppl_results(workdir) -> dict:
-    cfg = load_config([*SMOKE, "method=ppl", f"run_dir={workdir / 'ppl'}"])
-    return _run(cfg)
+def ppl_results(smoke_ppl) -> dict:
+    """The results ``run_all`` returned for it."""
+    return smoke_ppl[1]
 
 
 def test_ppl_smoke_results_follow_schema(ppl_results, workdir):
@@ -83,13 +86,12 @@ def test_ppl_lifelong_trains_only_new_components(ppl_results):
     assert stages[0]["trainable_parameters"] > 10 * stages[1]["trainable_parameters"]
 
 
-def test_baseline_smoke_end_to_end(workdir):
-    cfg = load_config([*SMOKE, "method=lora", "eval.videos=1", f"run_dir={workdir / 'lora'}"])
-    results = _run(cfg)
+def test_baseline_smoke_end_to_end(smoke_lora):
+    run_dir, results = smoke_lora  # made by LifelongExperiment.run_all: conftest.SMOKE_LORA
     validate_results(results)
-    assert list((workdir / "lora" / "videos" / "pretrain" / "open").glob("*.mp4"))
+    assert list((run_dir / "videos" / "pretrain" / "open").glob("*.mp4"))
     for png in ("learning_curves.png", "transfer_bars.png", "success_matrix_open.png"):
-        assert (workdir / "lora" / png).stat().st_size > 1000
+        assert (run_dir / png).stat().st_size > 1000
     assert results["method"] == "lora"
     assert set(results["lifelong"]) == {"open"}
     # Task-specific adapters leave earlier skills untouched as well.

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import SMOKE_LORA
 
 from ppl_rl.cli import run_cli
 from ppl_rl.config import load_config
@@ -26,7 +27,7 @@ from ppl_rl.lifelong.loop import LifelongExperiment
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[2]
-SMOKE = ["profile=smoke", "eval.episodes=2", "method=lora"]
+SMOKE = SMOKE_LORA  # the configuration of the shared run (conftest.smoke_lora)
 
 
 def _comparable(results: dict) -> dict:
@@ -43,10 +44,9 @@ def _comparable(results: dict) -> dict:
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory) -> tuple[Path, dict]:
-    run_dir = tmp_path_factory.mktemp("work") / "runs" / "lora"
-    LifelongExperiment(load_config([*SMOKE, f"run_dir={run_dir}"]), progress=False).run_all()
-    return run_dir, json.loads((run_dir / "results.json").read_text())
+def finished(smoke_lora) -> tuple[Path, dict]:
+    """The session's finished smoke LoRA run (``conftest.smoke_lora``), made with :data:`SMOKE`."""
+    return smoke_lora
 
 
 def _half_finished_copy(src: Path, dst: Path) -> None:

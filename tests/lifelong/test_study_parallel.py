@@ -2,7 +2,9 @@
 
 ER copies LoRA's pre-training (one pre-training family): in the parallel grid it starts once
 LoRA's pre-training has finished, and both runs compute what they compute alone (each runs on one
-core, one thread, as the session's fast runs: ``conftest.recipe_env``).
+core, one thread, as the runs made in this process: ``conftest.recipe_env``), bit for bit: every
+action digest and fingerprint of the session's smoke LoRA run (``conftest.smoke_lora``) and of an
+ER run that copies its pre-training.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import ROOT, comparable, recipe_env
+from conftest import ROOT, SMOKE_LORA, comparable, recipe_env
 
 
 def _without_config(results: dict) -> dict:
@@ -28,11 +30,15 @@ def _without_config(results: dict) -> dict:
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 cores for 2 runs at a time")
-def test_parallel_study_runs_two_at_a_time_and_waits_for_the_shared_pretraining(fast):
-    _, lora = fast.run("lora")
-    _, er = fast.run("er")
-    out = fast.root / "study_parallel"
-    args = [a for a in fast.args("lora") if not a.startswith(("method=", "run_dir="))]
+def test_parallel_study_runs_two_at_a_time_and_waits_for_the_shared_pretraining(smoke_lora):
+    from ppl_rl.config import load_config
+    from ppl_rl.lifelong.loop import LifelongExperiment
+
+    lora_dir, lora = smoke_lora
+    args = [a for a in SMOKE_LORA if not a.startswith("method=")]
+    er = LifelongExperiment(load_config([*args, "method=er", f"pretrain_from={lora_dir}",
+                                         f"run_dir={lora_dir.with_name('er')}"]), progress=False).run_all()
+    out = lora_dir.parents[1] / "study_parallel"
     proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "study.py"), *args, "methods=[lora,er]",
                            "seeds=[0]", f"out={out}", "study.parallel=2"],
                           env=recipe_env(), capture_output=True, text=True, timeout=1200)
