@@ -96,12 +96,15 @@ def slot_environment(slot: int, parallel: int, device: str, cores: list[int] | N
 
 
 def run_grid(planned: list[PlannedRun], parallel: int, device: str, script: Path, log_dir: Path,
-             poll_s: float = 2.0, progress: bool = True) -> list[PlannedRun]:
+             poll_s: float = 0.25, progress: bool = True) -> list[PlannedRun]:
     """Runs ``planned`` as subprocesses, ``parallel`` at a time, in order as they become ready.
 
     A run is ready when it waits for nothing, or when the run it waits for has finished its
     pre-training. Each run's output goes to ``<log_dir>/<run name>.log``. A finished run
     (``results.json`` present) is started too: the main job returns its results at once.
+
+    ``poll_s``: seconds between two looks at the runs (a few ``poll``/``stat`` calls, so short: a
+    run that is ready starts, and the grid ends, at most that long after it could).
 
     Returns:
         The runs, in the order given.
