@@ -45,20 +45,21 @@ def row(name: str, r: dict) -> str:
         pts = c.get(s)
         cells.append("–" if pts is None else " / ".join(f"{v:.2f}" for _, v in pts))
     fwt = scoped["fwt"]["mean"]
-    test = r.get("fwt_test", {}).get("scoped", {}).get("mean") if isinstance(r.get("fwt_test"), dict) else None
+    test = (r.get("fwt_test") or {}).get("mean")
     bwt = scoped["bwt"]["mean"]
     bwt_pre = scoped.get("bwt_pretrain")
     params = sorted({st["trainable_parameters"] for st in r["stages"][1:]})
+    pre = r["pretrain"]["mean"]
     cmd = f"`bash docs/ppl/run_decomposition.sh {name}`"
     fmt = lambda x: "–" if x is None else f"{x:+.2f}" if x < 0 else f"{x:.2f}"  # noqa: E731
-    return (f"| {name} | {'/'.join(map(str, params))} | " + " | ".join(cells)
+    return (f"| {name} | {pre:.2f} | {'/'.join(map(str, params))} | " + " | ".join(cells)
             + f" | {fwt:.2f} | {fmt(test)} | {fmt(bwt)} | {fmt(bwt_pre)} | {cmd} |")
 
 
 def table(root: Path) -> str:
-    lines = ["| probe | trained per stage | " + " | ".join(f"{s} (4 checkpoints)" for s in SKILLS)
+    lines = ["| probe | pre-training | trained per stage | " + " | ".join(f"{s} (4 checkpoints)" for s in SKILLS)
              + " | FWT | FWT test | BWT | BWT pre-training | command |",
-             "|---|---:|" + "---|" * len(SKILLS) + "---:|---:|---:|---:|---|"]
+             "|---|---:|---:|" + "---|" * len(SKILLS) + "---:|---:|---:|---:|---|"]
     names = [n for n in ORDER if (root / n).exists()] + sorted(
         p.name for p in root.iterdir() if p.is_dir() and p.name not in ORDER and p.name != "demos")
     for name in names:
