@@ -113,16 +113,7 @@ def _replay(calls) -> None:
 
 def _roofline(method: str, root: Path, skill: str, batch: int, repeats: int, obs: str) -> list[tuple]:
     """``[(part, GFLOP per step, ms, GFLOP/s)]`` of one training step's forward and backward."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    cfg = load_config([f"method={method}", f"train.batch_size={batch}", *OBSERVATIONS[obs]])
-    torch.manual_seed(0)
-    text = make_text_encoder(cfg)
-    view = {"with_image": cfg.policy.use_image, "state_dims": policy_state_dims(cfg)}
-    probe = DemoDataset(root, skill, text_encoder=text, seed=0, **view)
-    strategy = make_strategy(cfg, probe.state_dim, probe.action_dim, text.embed_dim, compute_stats([probe]))
-    with_flow = bool(getattr(getattr(strategy, "query", None), "uses_flow", False))
-    ds = DemoDataset(root, skill, text_encoder=text, seed=0, with_flow=with_flow, **view)
+    cfg, strategy, ds, _ = _setup(method, root, skill, batch, "auto", obs)
     strategy.setup_pretrain()
     strategy.modules.train()
     b = ds.sample(batch)
@@ -171,8 +162,9 @@ def _median_ms(fn, repeats: int) -> float:
     return statistics.median(_timed(fn) for _ in range(repeats)) * 1e3
 
 
-def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: str, impl: str,
-           obs: str = "state") -> dict[str, float]:
+def _setup(method: str, root: Path, skill: str, batch: int, flow: str, obs: str):
+    """The run configuration, the method's strategy (initial weights) and a seeded dataset of
+    ``skill``'s windows (with the flow where the method reads it, or ``flow == "always"``)."""
     cfg = load_config([f"method={method}", f"train.batch_size={batch}", *OBSERVATIONS[obs]])
     torch.manual_seed(0)
     text = make_text_encoder(cfg)
@@ -180,7 +172,12 @@ def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: 
     probe = DemoDataset(root, skill, text_encoder=text, seed=0, **view)
     strategy = make_strategy(cfg, probe.state_dim, probe.action_dim, text.embed_dim, compute_stats([probe]))
     with_flow = flow == "always" or bool(getattr(getattr(strategy, "query", None), "uses_flow", False))
-    ds = DemoDataset(root, skill, text_encoder=text, seed=0, with_flow=with_flow, **view)
+    return cfg, strategy, DemoDataset(root, skill, text_encoder=text, seed=0, with_flow=with_flow, **view), with_flow
+
+
+def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: str, impl: str,
+           obs: str = "state") -> dict[str, float]:
+    cfg, strategy, ds, with_flow = _setup(method, root, skill, batch, flow, obs)
     groups = strategy.setup_pretrain()
     optimizer, scheduler = make_optimizer(groups, cfg, total_steps=10_000, impl=impl)
     ema = EMA(strategy.modules, decay=cfg.policy.ema_decay)
