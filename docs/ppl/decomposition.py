@@ -2,6 +2,7 @@
 ``docs/ppl/run_decomposition.sh``.
 
     python docs/ppl/decomposition.py runs/decomp [--out docs/ppl/decomposition.md] [--figure docs/ppl/decomposition.png]
+    python docs/ppl/decomposition.py docs/results/decomp      (the same from the committed raw files)
 
 One row per finished probe: what the lifelong stages train (``prompt.unfreeze`` and the other
 settings that differ from ``base``), the parameters a stage trains, the success of each skill at each
@@ -18,12 +19,16 @@ from pathlib import Path
 
 SKILLS = ["grasp_banana", "place_cube_on_plate", "put_mug_in_drawer"]
 ORDER = ["base", "+state_encoder", "+cross_attn", "+text_proj", "+cond_encoder", "+final", "+backbone",
-         "+self_attn", "+ffn", "m_new20", "steps8000", "lr1e-2", "lr1e-1"]
+         "+self_attn", "+ffn", "m_new20", "steps8000", "lr1e-2", "lr1e-1", "entity"]
 
 
 def load(run: Path) -> dict | None:
-    path = run / "results.json"
-    return json.loads(path.read_text()) if path.exists() else None
+    """A probe's results: ``<root>/<probe>/results.json`` (a run folder) or ``<root>/<probe>.json``
+    (the raw files committed under docs/results/decomp)."""
+    for path in (run / "results.json", run.with_name(run.name + ".json")):
+        if path.exists():
+            return json.loads(path.read_text())
+    return None
 
 
 def curves(r: dict) -> dict[str, list[tuple[int, float]]]:
@@ -60,8 +65,7 @@ def table(root: Path) -> str:
     lines = ["| probe | pre-training | trained per stage | " + " | ".join(f"{s} (4 checkpoints)" for s in SKILLS)
              + " | FWT | FWT test | BWT | BWT pre-training | command |",
              "|---|---:|---:|" + "---|" * len(SKILLS) + "---:|---:|---:|---:|---|"]
-    names = [n for n in ORDER if (root / n).exists()] + sorted(
-        p.name for p in root.iterdir() if p.is_dir() and p.name not in ORDER and p.name != "demos")
+    names = [n for n in ORDER if (root / n).exists() or (root / f"{n}.json").exists()]
     for name in names:
         r = load(root / name)
         lines.append(row(name, r) if r else f"| {name} | (not finished) |")
