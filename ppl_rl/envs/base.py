@@ -44,6 +44,32 @@ _EMPTY = torch.Size([])
 # ("observation", "image", "agentview").
 _STATE_LEAF = keys.STATE[-1]
 _IMAGE_GROUP, _CAMERA_LEAF = keys.IMAGE[1], keys.IMAGE[2]
+
+
+def observation_tensordict(state: torch.Tensor, image: torch.Tensor | None, skill_id: torch.Tensor,
+                           success: torch.Tensor, instruction: str, extra: dict, batch_size: torch.Size,
+                           device: torch.device) -> TensorDict:
+    """The TensorDict of one observation of a skill env (one env or a batch of ``batch_size``):
+    the state and, when rendered, the camera image, with the skill id, success, instruction and
+    ``extra`` (reward and done flags of a step).
+
+    ``_new_unsafe`` skips the checks of TensorDict's constructor: the content is built here and
+    known to be consistent, and the checks cost as much as the physics.
+    """
+    obs = {_STATE_LEAF: state}
+    if image is not None:
+        obs[_IMAGE_GROUP] = TensorDict._new_unsafe({_CAMERA_LEAF: image}, batch_size=batch_size, device=device)
+    return TensorDict._new_unsafe(
+        {
+            keys.OBSERVATION: TensorDict._new_unsafe(obs, batch_size=batch_size, device=device),
+            keys.SKILL_ID: skill_id,
+            keys.SUCCESS: success,
+            keys.INSTRUCTION: NonTensorData(instruction, batch_size=batch_size, device=device),
+            **extra,
+        },
+        batch_size=batch_size,
+        device=device,
+    )
 assert keys.STATE[0] == keys.IMAGE[0] == keys.OBSERVATION
 
 
@@ -204,23 +230,9 @@ class SkillEnv(EnvBase):
         state = torch.from_numpy(self.state())
         if self.device.type != "cpu":
             state = state.to(self.device)
-        obs = {_STATE_LEAF: state}
-        if self.render_images:
-            # ``_new_unsafe`` skips the checks of TensorDict's constructor: the content is built
-            # here and known to be consistent, and the checks cost as much as the physics.
-            obs[_IMAGE_GROUP] = TensorDict._new_unsafe({_CAMERA_LEAF: self._render_image()}, batch_size=_EMPTY,
-                                                       device=self.device)
-        return TensorDict._new_unsafe(
-            {
-                keys.OBSERVATION: TensorDict._new_unsafe(obs, batch_size=_EMPTY, device=self.device),
-                keys.SKILL_ID: self._skill_id.clone(),
-                keys.SUCCESS: success,
-                keys.INSTRUCTION: NonTensorData(self.skill.instruction, batch_size=_EMPTY, device=self.device),
-                **extra,
-            },
-            batch_size=_EMPTY,
-            device=self.device,
-        )
+        image = self._render_image() if self.render_images else None
+        return observation_tensordict(state, image, self._skill_id.clone(), success, self.skill.instruction,
+                                      extra, _EMPTY, self.device)
 
     # --- rendering -----------------------------------------------------------------------------
     def render_into(self, out: np.ndarray) -> None:

@@ -20,16 +20,14 @@ from collections.abc import Callable, Sequence
 import mujoco
 import numpy as np
 import torch
-from tensordict import NonTensorData, TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from ppl_rl import keys
-from ppl_rl.envs.base import ACTION_DIM, SkillEnv, skill_specs
+from ppl_rl.envs.base import ACTION_DIM, SkillEnv, observation_tensordict, skill_specs
 
 __all__ = ["SkillBatchEnv"]
 
-_STATE_LEAF = keys.STATE[-1]
-_IMAGE_GROUP, _CAMERA_LEAF = keys.IMAGE[1], keys.IMAGE[2]
 
 
 class SkillBatchEnv(EnvBase):
@@ -160,24 +158,13 @@ class SkillBatchEnv(EnvBase):
                               keys.TRUNCATED: truncated, keys.DONE: done})
 
     def _observe(self, extra: dict[str, torch.Tensor]) -> TensorDict:
-        n = torch.Size([self.n_envs])
-        obs = {_STATE_LEAF: torch.from_numpy(self._states.copy()).to(self.device)}
+        state = torch.from_numpy(self._states.copy()).to(self.device)
+        image = None
         if self.render_images:
-            img = torch.from_numpy(np.ascontiguousarray(self._frames.transpose(0, 3, 1, 2)))
-            obs[_IMAGE_GROUP] = TensorDict._new_unsafe({_CAMERA_LEAF: img.to(self.device)}, batch_size=n,
-                                                       device=self.device)
+            image = torch.from_numpy(np.ascontiguousarray(self._frames.transpose(0, 3, 1, 2))).to(self.device)
         success = torch.from_numpy(self._success.copy()).to(self.device).unsqueeze(-1)
-        return TensorDict._new_unsafe(
-            {
-                keys.OBSERVATION: TensorDict._new_unsafe(obs, batch_size=n, device=self.device),
-                keys.SKILL_ID: self._skill_id.clone(),
-                keys.SUCCESS: success,
-                keys.INSTRUCTION: NonTensorData(self.skill.instruction, batch_size=n, device=self.device),
-                **extra,
-            },
-            batch_size=n,
-            device=self.device,
-        )
+        return observation_tensordict(state, image, self._skill_id.clone(), success, self.skill.instruction,
+                                      extra, torch.Size([self.n_envs]), self.device)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         if self._renderer is not None:
