@@ -47,18 +47,21 @@ def gains(strategy, batch, entities) -> dict[str, list[float]]:
     def tokens(x):
         return policy.state_encoder(x)
 
+    others = [t.detach() for t in _other_tokens(policy, batch)]  # image and text tokens: fixed
+
+    def condition(x):
+        return torch.cat([policy.state_encoder(x), *others], dim=1)
+
     def values(x):
-        obs = batch.clone()
-        cond = torch.cat([policy.state_encoder(x), *_other_tokens(policy, obs)], dim=1)
-        memory = policy.model.cond_encoder(cond + policy.model.cond_pos_emb[:, 1:])
+        memory = policy.model.cond_encoder(condition(x) + policy.model.cond_pos_emb[:, 1:])
         return torch.cat([layer.cross_attn.project_memory(memory)[1] for layer in policy.model.layers], dim=-1)
 
+    prompt = None
+    if getattr(strategy, "pool_active", False):
+        prompt = strategy.pool(strategy.query(batch.clone()), mode="open").get(keys.PROMPT).detach()
+
     def actions(x):
-        obs = batch.clone()
-        cond = torch.cat([policy.state_encoder(x), *_other_tokens(policy, obs)], dim=1)
-        prompt = None
-        if getattr(strategy, "pool_active", False):
-            prompt = strategy.pool(strategy.query(obs), mode="open").get(keys.PROMPT)
+        cond = condition(x)
         g = torch.Generator().manual_seed(0)
         noise = torch.randn(x.shape[0], policy.config.horizon, policy.config.action_dim, generator=g)
         t = torch.full((x.shape[0],), policy.config.num_train_timesteps - 1)
