@@ -163,6 +163,12 @@ class PromptConfig:
     #: uses). The parts are shared, so old skills' policies change with them (BWT is no longer 0 by
     #: construction). It says which frozen part holds a new skill back (docs/PPL.md, section 5).
     unfreeze: list[str] = field(default_factory=list, metadata=LIFELONG_ONLY)
+    #: A lifelong stage's new components also carry a map ``O_m`` of the normalised state, mixed by
+    #: the pool's weights (``W = sum alpha_m O_m``, the policy reads ``s + W s``; zero at creation,
+    #: 0 for the pre-training components). An old skill's map is built from its own components, so
+    #: scoped BWT stays exactly 0. It lets a new skill re-read the observation before the frozen
+    #: encoder (docs/PPL.md, section 5: what the decomposition found the new skills lack).
+    state_map: bool = field(default=False, metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -507,6 +513,11 @@ def check_prompt_config(q: PromptConfig, method: str) -> None:
         if part not in UNFREEZE_PARTS:
             raise config_error("prompt.unfreeze", q.unfreeze,
                                f"unknown part {part!r}; valid: {', '.join(UNFREEZE_PARTS)}")
+    if not isinstance(q.state_map, bool):
+        raise config_error("prompt.state_map", q.state_map, "must be true or false")
+    if q.state_map and not method.startswith("ppl"):
+        raise config_error("prompt.state_map", q.state_map,
+                           f"maps belong to prompt components; only the PPL methods read it, not method={method}")
     if q.unfreeze and (not method.startswith("ppl") or method == "ppl_alg1"):
         raise config_error("prompt.unfreeze", q.unfreeze,
                            f"only the PPL methods that freeze the backbone read it, not method={method}")
@@ -572,6 +583,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "prompt.new_init": "random",
     "train.lr_lifelong_backbone": 1e-4,  # read only by ppl_alg1, added with it
     "prompt.unfreeze": [],  # the decomposition diagnostic; nothing unfrozen before it
+    "prompt.state_map": False,
     "policy.state_encoder": "flat",
     "baseline.lora_targets": "attention",
 }

@@ -58,6 +58,9 @@ PROMPT_QUERY = "prompt_query"
 PROMPT = "prompt"
 #: Pool weights ``alpha``, float32 ``[M]``.
 PROMPT_WEIGHTS = "prompt_weights"
+#: The pool's map of the normalised state ``W = sum_m alpha_m O_m``, float32 ``[S, S]``: the policy
+#: reads ``s + W s`` (``prompt.state_map``).
+PROMPT_STATE_MAP = "prompt_state_map"
 #: Full predicted action chunk, float32 ``[horizon, A]``.
 ACTION_CHUNK = ACTION_CHUNK_KEY
 #: Boolean ``[horizon]``: True where a window's action step is padding past the episode end.

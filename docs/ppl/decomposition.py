@@ -19,7 +19,8 @@ from pathlib import Path
 
 SKILLS = ["grasp_banana", "place_cube_on_plate", "put_mug_in_drawer"]
 ORDER = ["base", "+state_encoder", "+cross_attn", "+text_proj", "+cond_encoder", "+final", "+backbone",
-         "+self_attn", "+ffn", "m_new20", "steps8000", "lr1e-2", "lr1e-1", "entity"]
+         "+self_attn", "+ffn", "m_new20", "steps8000", "lr1e-2", "lr1e-1", "entity", "state_map",
+         "entity+state_map"]
 
 
 def load(run: Path) -> dict | None:

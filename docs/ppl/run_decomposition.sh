@@ -6,7 +6,8 @@
 # other probe copies its pre-training (pretrain_from) and changes one thing:
 #   +<part>   PPL plus one backbone part trainable (prompt.unfreeze, a diagnostic: BWT is not 0)
 #   the capacity and optimisation axes (components per skill, steps, learning rate);
-#   `entity` pre-trains its own backbone whose state encoder reads each entity as a token.
+#   `entity` pre-trains its own backbone whose state encoder reads each entity as a token;
+#   `state_map` and `entity+state_map` add the remedy (prompt.state_map) to PPL on either backbone.
 #
 #   bash docs/ppl/run_decomposition.sh [name ...]     (no name: all, in this order)
 #   python docs/ppl/decomposition.py runs/decomp      (the table and the curves figure)
@@ -34,9 +35,12 @@ declare -A probe=(
   [lr1e-1]="train.lr_lifelong=1e-1 $copy"
   # the backbone change: the state read per entity (its own pre-training, on the same demos)
   [entity]="policy.state_encoder=entity data.root=$out/demos/tabletop_img64_warm_pre100_life50_seed0_dis"
+  # the remedy: each new component also carries a map of the normalised state (prompt.state_map)
+  [state_map]="prompt.state_map=true $copy"
+  [entity+state_map]="prompt.state_map=true policy.state_encoder=entity pretrain_from=$out/entity"
 )
 order=(base +state_encoder +cross_attn +text_proj +cond_encoder +final +backbone +self_attn +ffn
-       m_new20 steps8000 lr1e-2 lr1e-1 entity)
+       m_new20 steps8000 lr1e-2 lr1e-1 entity state_map entity+state_map)
 names=("$@"); [ ${#names[@]} -eq 0 ] && names=("${order[@]}")
 for name in "${names[@]}"; do
   [ -n "${probe[$name]+x}" ] || { echo "unknown probe $name; valid: ${order[*]}" >&2; exit 2; }

@@ -42,6 +42,7 @@ from ppl_rl.keys import (
     IMAGE_HISTORY,
     IS_INIT,
     PROMPT,
+    PROMPT_STATE_MAP,
     STATE,
     STATE_HISTORY,
     TEXT_EMBEDDING,
@@ -315,15 +316,25 @@ class DiffusionPolicy(nn.Module):
                 raise KeyError(f"normalisation stats need {key!r} (or {name!r}); got {list(stats)}")
         self.normalizer.set_stats(named)
 
-    def encode_obs(self, obs: Mapping | TensorDictBase) -> Tensor:
-        """Condition tokens ``[B, Tc, D]`` from an observation batch."""
+    def encode_obs(self, obs: Mapping | TensorDictBase, state_map: Tensor | None = None) -> Tensor:
+        """Condition tokens ``[B, Tc, D]`` from an observation batch.
+
+        ``state_map`` ``[B, S, S]`` (a prompt pool's :data:`~ppl_rl.keys.PROMPT_STATE_MAP`): the
+        state encoder reads ``s + W s`` of the normalised state ``s`` instead of ``s``.
+        """
         c = self.config
         state = _get(obs, STATE_HISTORY, f"[B, {c.n_obs_steps}, {c.state_dim}]")
         if state.dim() != 3 or state.shape[1:] != (c.n_obs_steps, c.state_dim):
             raise ValueError(
                 f"{STATE_HISTORY!r} must be [B, {c.n_obs_steps}, {c.state_dim}], got {tuple(state.shape)}"
             )
-        tokens = [self.state_encoder(self.normalizer.normalize("state", state.to(self.device).float()))]
+        state = self.normalizer.normalize("state", state.to(self.device).float())
+        if state_map is not None:
+            if state_map.shape != (state.shape[0], c.state_dim, c.state_dim):
+                raise ValueError(f"state_map must be [{state.shape[0]}, {c.state_dim}, {c.state_dim}], "
+                                 f"got {tuple(state_map.shape)}")
+            state = state + torch.einsum("bij,btj->bti", state_map.to(state), state)
+        tokens = [self.state_encoder(state)]
         if self.image_encoder is not None:
             img = _get(obs, IMAGE_HISTORY, f"[B, {c.n_obs_steps}, *{c.image_shape}]")
             if img.shape[1:] != (c.n_obs_steps, *c.image_shape):
@@ -338,7 +349,7 @@ class DiffusionPolicy(nn.Module):
 
     # ------------------------------------------------------------------ training
     def compute_loss(
-        self, batch: Mapping | TensorDictBase, prompt: Tensor | None = None
+        self, batch: Mapping | TensorDictBase, prompt: Tensor | None = None, state_map: Tensor | None = None
     ) -> dict[str, Tensor]:
         """Denoising loss on a batch of demonstration windows.
 
@@ -348,6 +359,7 @@ class DiffusionPolicy(nn.Module):
                 ``[B, horizon, A]``, ``DIFFUSION_TIMESTEP`` ``[B]``), else they are drawn here
                 (``randn_like`` then ``randint`` from torch's global generator).
             prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
+            state_map: ``[B, S, S]`` or ``None`` (:meth:`encode_obs`).
 
         Returns:
             ``{"loss": scalar mse, "mse_per_sample": [B] (detached), "timesteps": [B],
@@ -360,7 +372,7 @@ class DiffusionPolicy(nn.Module):
                 f"{ACTION!r} must be [B, {c.horizon}, {c.action_dim}], got {tuple(action.shape)}"
             )
         x0 = self.normalizer.normalize("action", action.to(self.device).float())
-        cond = self.encode_obs(batch)
+        cond = self.encode_obs(batch, state_map)
         b = x0.shape[0]
         noise, t = _given(batch, DIFFUSION_NOISE), _given(batch, DIFFUSION_TIMESTEP)
         if (noise is None) != (t is None):
@@ -390,6 +402,7 @@ class DiffusionPolicy(nn.Module):
         prompt: Tensor | None = None,
         generator: torch.Generator | None = None,
         noise: Tensor | None = None,
+        state_map: Tensor | None = None,
     ) -> Tensor:
         """Sample an action chunk with DDIM, reusing the condition cache across steps.
 
@@ -399,12 +412,13 @@ class DiffusionPolicy(nn.Module):
             generator: seeded ``torch.Generator`` for the initial noise (deterministic sampling).
             noise: the initial noise ``[B, horizon, A]`` itself (then ``generator`` is unused:
                 DDIM with ``eta = 0`` draws nothing after it).
+            state_map: ``[B, S, S]`` or ``None`` (:meth:`encode_obs`).
 
         Returns:
             Unnormalised actions ``[B, horizon, A]``; the chunk starts at the last observation step.
         """
         c = self.config
-        cond = self.encode_obs(obs)
+        cond = self.encode_obs(obs, state_map)
         scheduler = self.inference_scheduler
         cache = self.model.precompute_steps(self.model.encode_condition(cond, prompt), scheduler.timesteps)
         shape = (cond.shape[0], c.horizon, c.action_dim)
@@ -489,7 +503,7 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         if prompt_module is not None:
             in_keys += [k for k in getattr(prompt_module, "in_keys", []) if k not in in_keys]
         elif use_prompt:
-            in_keys.append(PROMPT)  # optional: used when present
+            in_keys += [PROMPT, PROMPT_STATE_MAP]  # optional: used when present
         self.in_keys = in_keys + [EPISODE_SEED, EPISODE_STEP]  # optional: the episodes' noise streams
         self.out_keys = [ACTION_CHUNK]
         self.generator = None if seed is None else torch.Generator(device=policy.device).manual_seed(seed)
@@ -532,14 +546,13 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         if pad:
             sub = sub[torch.cat([torch.arange(n), torch.zeros(pad, dtype=torch.long)])]
         sub = sub.clone(False)
-        prompt = None
+        prompt = state_map = None
         if self.prompt_module is not None:
             sub = self.prompt_module(sub)
+        if self.prompt_module is not None or self.use_prompt:
             # A prompt module may legitimately write no prompt (a skill learned without prompts).
-            prompt = sub.get(PROMPT, None)
-        elif self.use_prompt:
-            prompt = sub.get(PROMPT, None)
-        chunk = self.policy.predict_chunk(sub, prompt=prompt, noise=noise)[:n]
+            prompt, state_map = sub.get(PROMPT, None), sub.get(PROMPT_STATE_MAP, None)
+        chunk = self.policy.predict_chunk(sub, prompt=prompt, noise=noise, state_map=state_map)[:n]
         tensordict.set(ACTION_CHUNK, chunk.reshape(*batch_shape, c.horizon, c.action_dim))
         return tensordict
 

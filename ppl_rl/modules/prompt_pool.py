@@ -7,6 +7,12 @@ Components ``P in R^{M x n_layers x Lp x D}``, keys ``K in R^{M x Dq}`` and atte
 The pool grows by stages: each :meth:`PrimitivePromptPool.expand` appends a chunk of components
 initialised orthogonal to the existing ones (as CODA-Prompt does) and
 :meth:`PrimitivePromptPool.freeze_old` leaves only the newest chunk trainable.
+
+With ``state_dim > 0`` every component also carries a map of the normalised state
+``O_m in R^{S x S}`` (zero at creation), mixed by the same weights: ``W = sum_m alpha_m O_m``, and
+the policy reads ``s + W s`` (:data:`~ppl_rl.keys.PROMPT_STATE_MAP`). A new skill's components can
+then re-read the observation (route an object that no earlier skill used to the inputs the frozen
+encoder reads) while an old skill's map, built from its own components, stays the same.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_WEIGHTS, SKILL_ID
+from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_STATE_MAP, PROMPT_WEIGHTS, SKILL_ID
 from ppl_rl.seeds import POOL_SEED_FACTOR
 
 POOL_MODES = ("open", "scoped")
@@ -84,8 +90,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
     """Expandable pool of primitive prompts with query-dependent weights.
 
     Call it on a TensorDict (reads ``PROMPT_QUERY`` and, in ``"scoped"`` mode, ``SKILL_ID``;
-    writes ``PROMPT`` ``[..., n_layers, Lp, D]`` and ``PROMPT_WEIGHTS`` ``[..., M]``) or on a
-    tensor query ``[..., Dq]`` (returns ``(prompt, weights)``).
+    writes ``PROMPT`` ``[..., n_layers, Lp, D]``, ``PROMPT_WEIGHTS`` ``[..., M]`` and, with
+    ``state_dim``, ``PROMPT_STATE_MAP`` ``[..., S, S]``) or on a tensor query ``[..., Dq]``
+    (returns ``(prompt, weights)``; :meth:`compute_all` also returns the state map).
 
     Components are stored as one chunk per stage (``nn.ParameterList`` ``P``, ``K``, ``A``) so
     that a stage's components can be frozen as a whole. In ``"open"`` mode every component takes
@@ -107,6 +114,8 @@ class PrimitivePromptPool(TensorDictModuleBase):
         scope_key: key holding the skill of each sample in ``"scoped"`` mode (int ids, or
             strings registered by :meth:`register_skill`). Default ``SKILL_ID``.
         seed: seed of the initialisation (and of later expansions). Default 0.
+        state_dim: ``S > 0`` gives every component a state map ``O_m [S, S]``, zero at creation
+            (``O``, one entry per chunk like ``P``). Default 0: none.
 
     Example:
         >>> import torch
@@ -132,8 +141,12 @@ class PrimitivePromptPool(TensorDictModuleBase):
         mode: str = "open",
         scope_key: NestedKey = SKILL_ID,
         seed: int = 0,
+        state_dim: int = 0,
     ) -> None:
         super().__init__()
+        if int(state_dim) < 0:
+            raise ValueError(f"PrimitivePromptPool: state_dim must be >= 0, got {state_dim}")
+        self.state_dim = int(state_dim)
         for name, value in {
             "n_components": n_components,
             "n_layers": n_layers,
@@ -152,11 +165,13 @@ class PrimitivePromptPool(TensorDictModuleBase):
         self.prompt_init_std = float(prompt_init_std)
         self.scope_key = scope_key
         self.in_keys = [PROMPT_QUERY]
-        self.out_keys = [PROMPT, PROMPT_WEIGHTS]
+        self.out_keys = [PROMPT, PROMPT_WEIGHTS] + ([PROMPT_STATE_MAP] if self.state_dim else [])
         self.seed = int(seed)
         self.P = nn.ParameterList()
         self.K = nn.ParameterList()
         self.A = nn.ParameterList()
+        #: State maps per chunk (empty without ``state_dim``).
+        self.O = nn.ParameterList()
         #: skill (int id or instruction string) -> number of components when it was registered.
         self.skills: dict[int | str, int] = {}
         self.mode = mode
@@ -237,11 +252,18 @@ class PrimitivePromptPool(TensorDictModuleBase):
         self.P.append(nn.Parameter(p.to(device)))
         self.K.append(nn.Parameter(k.to(device)))
         self.A.append(nn.Parameter(a.to(device)))
+        if self.state_dim:
+            self.O.append(nn.Parameter(torch.zeros(int(n), self.state_dim, self.state_dim, device=device)))
+
+    @property
+    def chunk_lists(self) -> tuple[nn.ParameterList, ...]:
+        """The per-chunk parameter lists: ``P``, ``K``, ``A`` and (with ``state_dim``) ``O``."""
+        return (self.P, self.K, self.A, self.O) if self.state_dim else (self.P, self.K, self.A)
 
     def freeze_old(self) -> None:
-        """Freezes every chunk but the newest (its P, K and A stay trainable)."""
+        """Freezes every chunk but the newest (its P, K, A and O stay trainable)."""
         last = len(self.P) - 1
-        for plist in (self.P, self.K, self.A):
+        for plist in self.chunk_lists:
             for i, param in enumerate(plist):
                 param.requires_grad_(i == last)
 
@@ -277,9 +299,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
         return self.skills[key]
 
     def chunks_in_scope(self, skill: int | str) -> int:
-        """How many chunks (``P[i]``, ``K[i]``, ``A[i]``, in order) ``skill``'s scoped prompt reads:
-        the entries of the state dict that can change its prompt are ``P.<i>``, ``K.<i>`` and
-        ``A.<i>`` for ``i`` below this number."""
+        """How many chunks (``P[i]``, ``K[i]``, ``A[i]``, ``O[i]``, in order) ``skill``'s scoped
+        prompt reads: the entries of the state dict that can change its prompt (and state map) are
+        ``P.<i>``, ``K.<i>``, ``A.<i>`` and ``O.<i>`` for ``i`` below this number."""
         scope, total, n_chunks = self.scope(skill), 0, 0
         for size in self.chunk_sizes:
             if total >= scope:
@@ -288,7 +310,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
         return n_chunks
 
     # ------------------------------------------------------------------ computation
-    def _combine(self, q: torch.Tensor, n: int, exact: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    def _combine(
+        self, q: torch.Tensor, n: int, exact: bool
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         # Uses exactly the first n components: slicing (not masking) keeps a scoped skill's
         # arithmetic identical whatever was appended later, hence bit-for-bit equal outputs.
         chunks, count = [], 0
@@ -296,29 +320,28 @@ class PrimitivePromptPool(TensorDictModuleBase):
             if count >= n:
                 break
             take = min(size, n - count)
-            chunks.append((self.P[i][:take], self.K[i][:take], self.A[i][:take]))
+            chunks.append(tuple(plist[i][:take] for plist in self.chunk_lists))
             count += take
-        P = torch.cat([c[0] for c in chunks])
-        K = torch.cat([c[1] for c in chunks])
-        A = torch.cat([c[2] for c in chunks])
+        P, K, A = (torch.cat([c[j] for c in chunks]) for j in range(3))
         alpha = F.cosine_similarity(q.unsqueeze(-2) * A, K, dim=-1)  # [B, n]
-        flat = P.reshape(P.shape[0], -1)
-        if exact:
-            # A running sum of elementwise products: a GEMM's rounding depends on the batch size
-            # (blocking), elementwise arithmetic does not, so a sample's prompt is the same bits
-            # in any batch. About 6x slower than the matmul at batch 64 and 45 components, hence
-            # only in scoped mode (evaluation of old skills).
-            prompt = alpha[:, :1] * flat[0]
-            for m in range(1, P.shape[0]):
-                prompt = prompt + alpha[:, m : m + 1] * flat[m]
-        else:
-            prompt = alpha @ flat
-        return prompt.reshape(q.shape[0], *P.shape[1:]), alpha
+        prompt = _mix(alpha, P.reshape(P.shape[0], -1), exact).reshape(q.shape[0], *P.shape[1:])
+        state_map = None
+        if self.state_dim:
+            O = torch.cat([c[3] for c in chunks])
+            state_map = _mix(alpha, O.reshape(O.shape[0], -1), exact).reshape(q.shape[0], *O.shape[1:])
+        return prompt, alpha, state_map
 
     def compute(
         self, query: torch.Tensor, skill: torch.Tensor | Sequence[int | str] | None = None, mode: str | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Prompt and weights for a tensor query.
+        """Prompt and weights for a tensor query (:meth:`compute_all` without the state map)."""
+        prompt, alpha, _ = self.compute_all(query, skill, mode)
+        return prompt, alpha
+
+    def compute_all(
+        self, query: torch.Tensor, skill: torch.Tensor | Sequence[int | str] | None = None, mode: str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Prompt, weights and state map for a tensor query.
 
         Args:
             query: float ``[..., Dq]``.
@@ -327,7 +350,8 @@ class PrimitivePromptPool(TensorDictModuleBase):
             mode: ``"open"`` or ``"scoped"`` for this call; ``None`` (default) uses :attr:`mode`.
 
         Returns:
-            ``prompt`` ``[..., n_layers, Lp, D]`` and ``weights`` ``[..., M]`` (0 out of scope).
+            ``prompt`` ``[..., n_layers, Lp, D]``, ``weights`` ``[..., M]`` (0 out of scope) and
+            the state map ``[..., S, S]`` (``None`` without ``state_dim``).
         """
         if query.ndim < 1 or query.shape[-1] != self.query_dim:
             raise ValueError(
@@ -337,20 +361,25 @@ class PrimitivePromptPool(TensorDictModuleBase):
         lead = query.shape[:-1]
         q = query.reshape(-1, self.query_dim)
         m = self.num_components
+        s = self.state_dim
         if mode == "open":
-            prompt, alpha = self._combine(q, m, exact=False)
+            prompt, alpha, state_map = self._combine(q, m, exact=False)
         else:
             scopes = self._scopes(skill, q.shape[0])
             prompt = q.new_zeros(q.shape[0], self.n_layers, self.prompt_length, self.embed_dim)
             alpha = q.new_zeros(q.shape[0], m)
+            state_map = q.new_zeros(q.shape[0], s, s) if s else None
             for n in sorted(set(scopes)):
-                idx = torch.tensor([i for i, s in enumerate(scopes) if s == n], device=q.device)
-                p_n, a_n = self._combine(q[idx], n, exact=True)
+                idx = torch.tensor([i for i, sc in enumerate(scopes) if sc == n], device=q.device)
+                p_n, a_n, w_n = self._combine(q[idx], n, exact=True)
                 prompt = prompt.index_copy(0, idx, p_n)
                 alpha = alpha.index_copy(0, idx, F.pad(a_n, (0, m - n)))
+                if s:
+                    state_map = state_map.index_copy(0, idx, w_n)
         return (
             prompt.reshape(*lead, self.n_layers, self.prompt_length, self.embed_dim),
             alpha.reshape(*lead, m),
+            None if state_map is None else state_map.reshape(*lead, s, s),
         )
 
     def _scopes(self, skill: Any, batch: int) -> list[int]:
@@ -403,9 +432,11 @@ class PrimitivePromptPool(TensorDictModuleBase):
                 from ppl_rl.modules.text import _flatten_strings
 
                 skill, _ = _flatten_strings(skill, self.scope_key)
-        prompt, alpha = self.compute(query, skill, mode)
+        prompt, alpha, state_map = self.compute_all(query, skill, mode)
         tensordict.set(PROMPT, prompt)
         tensordict.set(PROMPT_WEIGHTS, alpha)
+        if state_map is not None:
+            tensordict.set(PROMPT_STATE_MAP, state_map)
         return tensordict
 
     # ------------------------------------------------------------------ persistence
@@ -424,9 +455,14 @@ class PrimitivePromptPool(TensorDictModuleBase):
         sizes = []
         while f"{prefix}P.{len(sizes)}" in state_dict:
             sizes.append(state_dict[f"{prefix}P.{len(sizes)}"].shape[0])
+        if self.state_dim:
+            # A pool saved without state maps (a pre-training made without them) loads with zero
+            # maps: the function it computed, since ``s + 0 s = s``.
+            for i, size in enumerate(sizes):
+                state_dict.setdefault(f"{prefix}O.{i}", torch.zeros(size, self.state_dim, self.state_dim))
         if sizes and sizes != self.chunk_sizes:
             device = self.P[0].device
-            for name in ("P", "K", "A"):
+            for name in ("P", "K", "A") + (("O",) if self.state_dim else ()):
                 plist = nn.ParameterList(
                     nn.Parameter(torch.empty_like(state_dict[f"{prefix}{name}.{i}"], device=device))
                     for i in range(len(sizes))
@@ -440,5 +476,18 @@ class PrimitivePromptPool(TensorDictModuleBase):
         return (
             f"chunks={self.chunk_sizes}, n_layers={self.n_layers}, prompt_length={self.prompt_length}, "
             f"embed_dim={self.embed_dim}, query_dim={self.query_dim}, mode={self.mode!r}, "
-            f"skills={len(self.skills)}"
+            f"skills={len(self.skills)}" + (f", state_dim={self.state_dim}" if self.state_dim else "")
         )
+
+
+def _mix(alpha: torch.Tensor, flat: torch.Tensor, exact: bool) -> torch.Tensor:
+    """``alpha [B, n] @ flat [n, F]``; with ``exact``, a running sum of elementwise products."""
+    if not exact:
+        return alpha @ flat
+    # A GEMM's rounding depends on the batch size (blocking), elementwise arithmetic does not, so
+    # a sample's prompt is the same bits in any batch. About 6x slower than the matmul at batch 64
+    # and 45 components, hence only in scoped mode (evaluation of old skills).
+    out = alpha[:, :1] * flat[0]
+    for m in range(1, flat.shape[0]):
+        out = out + alpha[:, m : m + 1] * flat[m]
+    return out

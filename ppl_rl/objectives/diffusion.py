@@ -17,6 +17,7 @@ from ppl_rl.keys import (
     DIFFUSION_TIMESTEP,
     IMAGE_HISTORY,
     PROMPT,
+    PROMPT_STATE_MAP,
     STATE_HISTORY,
     TEXT_EMBEDDING,
 )
@@ -153,7 +154,8 @@ class DiffusionLoss(LossModule):
         for key in (DIFFUSION_NOISE, DIFFUSION_TIMESTEP):  # drawn by the caller (data-parallel training)
             if key in tensordict.keys(True):
                 batch[key] = tensordict.get(key)
-        out = self.policy.compute_loss(batch, prompt=prompt)
+        # A prompt pool with state maps writes one beside the prompt (prompt.state_map).
+        out = self.policy.compute_loss(batch, prompt=prompt, state_map=tensordict.get(PROMPT_STATE_MAP, None))
 
         result = {"loss_diffusion": out["loss"]}
         if "moe_balance" in out:

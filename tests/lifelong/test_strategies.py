@@ -382,6 +382,25 @@ def test_unfreeze_backbone_trains_the_whole_policy_and_is_refused_outside_frozen
         load_config(["profile=smoke", "prompt.unfreeze=[encoder]"])
 
 
+def test_state_maps_train_in_lifelong_stages_only_and_reach_the_policy():
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.state_map=true"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    groups = s.setup_pretrain()
+    _, trainable = _grads(s, cfg, groups, skill_id=0)
+    assert "pool.P.0" in trainable and "pool.O.0" not in trainable  # pre-training: maps stay 0
+    s.register_skill("grasp_cube", 0)
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    with_grad, trainable = _grads(s, cfg, groups)
+    newest = {f"pool.{x}.1" for x in ("P", "K", "A", "O")}
+    assert with_grad == trainable == newest  # the map's gradient comes through the policy
+    per_component = (cfg.policy.n_layers * cfg.prompt.prompt_length * cfg.policy.d_model
+                     + 2 * cfg.prompt.query_dim + S * S)
+    assert s.trainable_parameters() == cfg.prompt.m_new * per_component
+    for method in ("lora", "sequential", "multitask"):
+        with pytest.raises(ValueError, match="prompt.state_map"):
+            load_config(["profile=smoke", f"method={method}", "prompt.state_map=true"])
+
+
 @pytest.mark.parametrize("method", ["multitask", "lora", "ppl"])
 def test_entity_state_encoder_gives_one_token_per_entity_and_step(method):
     from ppl_rl.envs.entities import tabletop_entities

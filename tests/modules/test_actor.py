@@ -435,3 +435,23 @@ def test_padding_rows_are_dropped():
     assert not torch.equal(out[ACTION_CHUNK][1], out[ACTION_CHUNK][0])
     with pytest.raises(ValueError, match="min_plan_rows"):
         DiffusionChunkPlanner(policy, min_plan_rows=0)
+
+
+def test_a_state_map_is_what_the_encoder_reads():
+    # s + W s with W = P - I (P swapping state dims 0 and 1) reads the swapped state: the policy
+    # then plans what it plans for an observation whose two dims are swapped (min-max stats equal
+    # per dimension, so normalising commutes with the swap).
+    policy = DiffusionPolicy(state_dim=4, action_dim=2, d_model=16, n_layers=1).eval()
+    policy.set_normalization_stats({"state": dict(min=-torch.ones(4), max=torch.ones(4)),
+                                    "action": dict(min=-torch.ones(2), max=torch.ones(2))})
+    state = torch.rand(3, 2, 4) * 2 - 1
+    swap = torch.eye(4)[[1, 0, 2, 3]]
+    noise = torch.randn(3, policy.config.horizon, 2)
+    mapped = policy.predict_chunk({STATE_HISTORY: state}, noise=noise, state_map=(swap - torch.eye(4)).expand(3, 4, 4))
+    swapped = policy.predict_chunk({STATE_HISTORY: state[..., [1, 0, 2, 3]]}, noise=noise)
+    assert torch.allclose(mapped, swapped, atol=1e-5)
+    # Not vacuous: the map changes the condition tokens (an untrained policy barely reads them).
+    tokens = policy.encode_obs({STATE_HISTORY: state})
+    assert not torch.allclose(policy.encode_obs({STATE_HISTORY: state}, (swap - torch.eye(4)).expand(3, 4, 4)), tokens)
+    with pytest.raises(ValueError, match=r"state_map must be \[3, 4, 4\]"):
+        policy.predict_chunk({STATE_HISTORY: state}, noise=noise, state_map=torch.zeros(3, 4))

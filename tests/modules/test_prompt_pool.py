@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 
-from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_WEIGHTS, SKILL_ID
+from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_STATE_MAP, PROMPT_WEIGHTS, SKILL_ID
 from ppl_rl.modules.prompt_pool import PrimitivePromptPool, orthogonal_rows, split_prompt
 
 L, LP, D, DQ = 2, 4, 8, 12
@@ -222,3 +222,44 @@ def test_chunks_in_scope():
     assert [pool.chunks_in_scope(s) for s in (0, 1)] == [1, 2]
     with pytest.raises(KeyError, match="not registered"):
         pool.chunks_in_scope(5)
+
+
+def test_state_maps_mix_by_the_weights_and_keep_old_skills_exact():
+    S = 5
+    pool = make_pool(3, state_dim=S)
+    assert pool.out_keys == [PROMPT, PROMPT_WEIGHTS, PROMPT_STATE_MAP]
+    query = torch.randn(4, DQ)
+    prompt, alpha, state_map = pool.compute_all(query)
+    assert state_map.shape == (4, S, S) and torch.count_nonzero(state_map) == 0  # zero at creation
+    pool.register_skill(0)
+    pool.expand(2)
+    pool.freeze_old()
+    assert {n for n, p in pool.named_parameters() if p.requires_grad} == {"P.1", "K.1", "A.1", "O.1"}
+    pool.register_skill(1)
+    with torch.no_grad():
+        pool.O[0].normal_()
+        pool.O[1].normal_()
+        pool.P[1].normal_()
+    _, alpha, state_map = pool.compute_all(query)
+    by_hand = torch.einsum("bm,mij->bij", alpha, torch.cat(list(pool.O)))
+    assert torch.allclose(state_map, by_hand, atol=1e-5)
+    # Scoped: skill 0's map is built from its own 3 components, whatever chunk 1 holds.
+    skills = torch.tensor([0, 1, 0, 1])
+    before = pool.compute_all(query, skills, mode="scoped")[2]
+    assert torch.allclose(before[0], torch.einsum("m,mij->ij", alpha[0, :3], pool.O[0]), atol=1e-5)
+    with torch.no_grad():
+        pool.O[1].normal_()
+    after = pool.compute_all(query, skills, mode="scoped")[2]
+    assert torch.equal(after[[0, 2]], before[[0, 2]]) and not torch.equal(after[[1, 3]], before[[1, 3]])
+    # Written into a TensorDict beside the prompt.
+    td = pool(TensorDict({PROMPT_QUERY: query}, batch_size=[4]))
+    assert td[PROMPT_STATE_MAP].shape == (4, S, S)
+    # A pool saved without maps (a pre-training made without them) loads with zero maps.
+    plain = make_pool(3)
+    plain.expand(2)
+    fresh = make_pool(3, state_dim=S)
+    fresh.load_state_dict(plain.state_dict())
+    assert fresh.chunk_sizes == [3, 2] and all(torch.count_nonzero(o) == 0 for o in fresh.O)
+    assert torch.equal(fresh.compute(query)[0], plain.compute(query)[0])
+    with pytest.raises(ValueError, match="state_dim must be >= 0"):
+        make_pool(3, state_dim=-1)

@@ -23,7 +23,9 @@ class PPLStrategy(Strategy):
     """Primitive Prompt Learning: a motion-aware query weighs an expandable prompt pool.
 
     Pre-training trains backbone, query network and ``M_pre`` components jointly; each lifelong
-    skill appends ``M_new`` components (orthogonal to the others) and trains only those.
+    skill appends ``M_new`` components (orthogonal to the others) and trains only those. With
+    ``prompt.state_map`` a lifelong stage's components also carry maps of the normalised state
+    (:class:`~ppl_rl.modules.prompt_pool.PrimitivePromptPool`, ``state_dim``).
     """
 
     name = "ppl"
@@ -42,6 +44,7 @@ class PPLStrategy(Strategy):
         self.pool = PrimitivePromptPool(
             n0, n_layers=cfg.policy.n_layers, prompt_length=length, embed_dim=cfg.policy.d_model,
             query_dim=pc.query_dim, seed=cfg.seed, prompt_init_std=initial_prompt_std(cfg),
+            state_dim=state_dim if pc.state_map else 0,
         )
         #: The pool takes part once it holds trained components (always, with pre-trained prompts).
         self.pool_active = self.pretrain_prompts
@@ -80,7 +83,12 @@ class PPLStrategy(Strategy):
         groups = [{"params": list(self.policy.parameters()), "lr": self.cfg.train.lr_backbone}]
         if self.pretrain_prompts:
             groups[0]["params"] += list(self.query.parameters())
-            groups.append({"params": list(self.pool.parameters()), "lr": self.cfg.train.lr_prompt})
+            # State maps (prompt.state_map) are what lifelong components add: pre-training trains
+            # the state encoder itself, and its components' maps stay 0.
+            self.pool.O.requires_grad_(False)
+            maps = {id(p) for p in self.pool.O.parameters()}
+            groups.append({"params": [p for p in self.pool.parameters() if id(p) not in maps],
+                           "lr": self.cfg.train.lr_prompt})
         else:
             self.query.requires_grad_(False)
             self.pool.requires_grad_(False)
