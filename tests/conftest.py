@@ -26,3 +26,18 @@ def _seed_everything():
     np.random.seed(0)
     torch.manual_seed(0)
     yield
+
+
+#: Session fixtures that each make finished runs (tests/lifelong/conftest.py): the tests that read
+#: one run in the same worker, so that its runs are made once.
+_RUN_FIXTURES = {"fast": "fast_runs", "smoke_ppl": "smoke_runs", "smoke_lora": "smoke_runs"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Work groups for pytest-xdist's ``--dist loadgroup`` (the README's command runs one worker
+    per core): a test that reads a session's finished runs goes with the others that read them;
+    every other test goes with its module (its module-scoped fixtures are built once)."""
+    for item in items:
+        names = item.fixturenames
+        group = next((g for f, g in _RUN_FIXTURES.items() if f in names), None)
+        item.add_marker(pytest.mark.xdist_group(group or item.nodeid.split("::")[0]))

@@ -37,7 +37,8 @@ declare -A probe=(
   [entity]="policy.state_encoder=entity data.root=$out/demos/tabletop_img64_warm_pre100_life50_seed0_dis"
   # the remedy: each new component also carries a map of the normalised state (prompt.state_map)
   [state_map]="prompt.state_map=true $copy"
-  [entity+state_map]="prompt.state_map=true policy.state_encoder=entity pretrain_from=$out/entity"
+  [entity+state_map]="prompt.state_map=true policy.state_encoder=entity pretrain_from=$out/entity
+    data.root=$out/demos/tabletop_img64_warm_pre100_life50_seed0_dis"
 )
 order=(base +state_encoder +cross_attn +text_proj +cond_encoder +final +backbone +self_attn +ffn
        m_new20 steps8000 lr1e-2 lr1e-1 entity state_map entity+state_map)

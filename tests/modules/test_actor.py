@@ -168,9 +168,9 @@ class _CountingPolicy:
         self.calls = []
         self.inner = policy.predict_chunk
 
-        def predict(obs, prompt=None, generator=None, noise=None):
+        def predict(obs, prompt=None, generator=None, noise=None, state_map=None):
             self.calls.append((obs.batch_size[0], None if prompt is None else prompt.shape))
-            return self.inner(obs, prompt, generator, noise)
+            return self.inner(obs, prompt, generator, noise, state_map)
 
         policy.predict_chunk = predict
 
