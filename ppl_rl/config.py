@@ -132,7 +132,10 @@ class PolicyConfig(DiffusionSettings):
     #: How the state becomes condition tokens: ``flat`` (one MLP over the whole state, one token per
     #: observation step) or ``entity`` (the suite's entities, :mod:`ppl_rl.envs.entities`, each a
     #: token through one shared encoder with an entity embedding; the privileged state only).
-    state_encoder: str = field(default="flat", metadata=OUTSIDE_POLICY_MODULE)
+    #: ``None`` (default): ``entity`` where the suite names its entities and the policy reads the
+    #: privileged state, else ``flat``, resolved by :func:`load_config`
+    #: (:func:`resolve_state_encoder`; docs/PPL.md, section 5).
+    state_encoder: str | None = field(default=None, metadata=OUTSIDE_POLICY_MODULE)
 
 
 @dataclass
@@ -167,8 +170,9 @@ class PromptConfig:
     #: the pool's weights (``W = sum alpha_m O_m``, the policy reads ``s + W s``; zero at creation,
     #: 0 for the pre-training components). An old skill's map is built from its own components, so
     #: scoped BWT stays exactly 0. It lets a new skill re-read the observation before the frozen
-    #: encoder (docs/PPL.md, section 5: what the decomposition found the new skills lack).
-    state_map: bool = field(default=False, metadata=LIFELONG_ONLY)
+    #: encoder (docs/PPL.md, section 5: what the decomposition found the new skills lack). ``None``
+    #: (default): true for the PPL methods, false for the others, resolved by :func:`load_config`.
+    state_map: bool | None = field(default=None, metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -412,6 +416,25 @@ def resolve_lifelong_lr(cfg: Config) -> float:
     """
     lr = cfg.train.lr_lifelong
     return LIFELONG_LR.get(cfg.method, cfg.train.lr_backbone) if lr is None else lr
+
+
+def resolve_state_encoder(cfg: Config) -> str:
+    """``policy.state_encoder`` if set, else ``entity`` where the suite names its state entities
+    and the policy reads the privileged state, else ``flat``."""
+    if cfg.policy.state_encoder is not None:
+        return cfg.policy.state_encoder
+    from ppl_rl.envs.entities import state_entities
+
+    readable = cfg.policy.state == "privileged" and state_entities(cfg.env.suite) is not None
+    return "entity" if readable else "flat"
+
+
+def resolve_state_map(cfg: Config) -> bool:
+    """``prompt.state_map`` if set, else true for the PPL methods (their lifelong components carry
+    state maps) and false for the others."""
+    if cfg.prompt.state_map is not None:
+        return bool(cfg.prompt.state_map)
+    return str(cfg.method).startswith("ppl")
 
 
 def validate_config(cfg: Config) -> None:
@@ -727,6 +750,13 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
     if cfg.train.lr_lifelong is None:
         # Stored resolved, so that a run's config.json names the learning rate it used.
         cfg.train.lr_lifelong = resolve_lifelong_lr(cfg)  # type: ignore[arg-type]
+    # The same for the state encoder and the state maps (a suite or method name checked first).
+    from ppl_rl.envs import list_suites
+
+    check_choice("env.suite", cfg.env.suite, list_suites())
+    check_choice("method", cfg.method, METHODS)
+    cfg.policy.state_encoder = resolve_state_encoder(cfg)  # type: ignore[arg-type]
+    cfg.prompt.state_map = resolve_state_map(cfg)  # type: ignore[arg-type]
     validate_config(cfg)  # type: ignore[arg-type]
     return cfg  # type: ignore[return-value]
 

@@ -14,10 +14,11 @@ import torch
 from demo_synth import write_skill
 
 from ppl_rl.config import load_config
+from ppl_rl.envs.sim import STATE_DIM
 from ppl_rl.data.dataset import DemoDataset, MultiSkillDataset, make_replay_subset
 from ppl_rl.lifelong.strategies import STRATEGIES, make_strategy, unit_stats
 
-S, A, T = 20, 7, 32
+S, A, T = STATE_DIM, 7, 32  # the tabletop's state: the default entity encoder reads its layout
 STATS = unit_stats(S, A)
 #: PPL expands its pool orthogonally to the components it has (it reads their values), which a
 #: tensor without data cannot give: its stages are placed on the CPU-only path of the

@@ -72,7 +72,7 @@ def _not_read(s, skill: str, mode: str) -> set[int]:
                 out |= {p.data_ptr() for p in s.lora.adapter_parameters(other).values()}
     if s.uses_prompts and mode == "scoped":
         # Chunk 0 is pre-training's, chunk i the i-th lifelong stage's.
-        for plist in (s.pool.P, s.pool.K, s.pool.A):
+        for plist in s.pool.chunk_lists:  # P, K, A and the state maps O
             out |= {p.data_ptr() for i, p in enumerate(plist) if i > learned}
     return out
 

@@ -12,6 +12,7 @@ import pytest
 from conftest import SMOKE_PPL
 
 from ppl_rl.config import ConfigError, load_config
+from ppl_rl.envs.sim import STATE_DIM
 from ppl_rl.lifelong.loop import LifelongExperiment
 from ppl_rl.results import load_results, validate_results
 
@@ -79,7 +80,9 @@ def test_ppl_scoped_bwt_is_exactly_zero(ppl_results):
 def test_ppl_lifelong_trains_only_new_components(ppl_results):
     stages = ppl_results["stages"]
     m_new, prompt = 2, load_config(SMOKE).prompt  # smoke profile: m_new = 2
-    per_component = 2 * prompt.query_dim + load_config(SMOKE).policy.n_layers * prompt.prompt_length * 64
+    # Prompt, key and attention vector, and the state map over the tabletop's state (prompt.state_map).
+    per_component = (2 * prompt.query_dim + load_config(SMOKE).policy.n_layers * prompt.prompt_length * 64
+                     + STATE_DIM**2)
     assert prompt.m_new == m_new
     for stage in stages[1:]:
         assert stage["trainable_parameters"] == m_new * per_component

@@ -13,6 +13,10 @@ from ppl_rl.lifelong.strategies import make_strategy
 S, A, DT, B = 31, 4, 32, 6
 
 
+#: What a PPL lifelong stage trains: the newest chunk's prompts, keys, attention vectors and state maps.
+NEWEST = {f"pool.{x}.1" for x in ("P", "K", "A", "O")}
+
+
 def _stats():
     return {keys.STATE: dict(min=-torch.ones(S), max=torch.ones(S), mean=torch.zeros(S), std=torch.ones(S)),
             keys.ACTION: dict(min=-torch.ones(A), max=torch.ones(A), mean=torch.zeros(A), std=torch.ones(A))}
@@ -90,9 +94,10 @@ def test_ppl_trains_only_the_new_components(method):
     s.register_skill("grasp_cube", 0)
     groups = s.setup_stage(1, "grasp_banana", 4)
     with_grad, trainable = _grads(s, cfg, groups)
-    newest = {f"pool.{x}.1" for x in ("P", "K", "A")}
+    newest = NEWEST
     assert with_grad == trainable == newest
-    per_component = cfg.policy.n_layers * cfg.prompt.prompt_length * cfg.policy.d_model + 2 * cfg.prompt.query_dim
+    per_component = (cfg.policy.n_layers * cfg.prompt.prompt_length * cfg.policy.d_model
+                     + 2 * cfg.prompt.query_dim + S * S)  # the state map (prompt.state_map, default)
     assert s.trainable_parameters() == cfg.prompt.m_new * per_component
 
 
@@ -138,7 +143,8 @@ def test_query_initialised_components_weigh_one_and_leave_the_policy_unchanged(p
     assert torch.count_nonzero(s.pool.P[1]) == 0
     assert torch.allclose(after[keys.PROMPT], before, atol=1e-6)  # P_new = 0: same prompt, same policy
     with_grad, trainable = _grads(s, cfg, groups)
-    assert with_grad == {"pool.P.1"} and trainable == {f"pool.{x}.1" for x in ("P", "K", "A")}
+    # P_new = 0 and O_new = 0: the weights of the new components have no gradient yet.
+    assert with_grad == {"pool.P.1", "pool.O.1"} and trainable == NEWEST
 
 
 def test_post_proj_prompts_start_at_the_scale_of_the_projected_tokens():
@@ -165,7 +171,7 @@ def test_alg1_variant_trains_the_new_components_and_the_backbone():
     s.register_skill("grasp_cube", 0)
     groups = s.setup_stage(1, "grasp_banana", 4)
     with_grad, trainable = _grads(s, cfg, groups)
-    assert {f"pool.{x}.1" for x in ("P", "K", "A")} <= with_grad
+    assert NEWEST <= with_grad
     assert any(n.startswith("policy.model") for n in with_grad)
     assert not any(n.startswith(("pool.P.0", "pool.K.0", "query.")) for n in trainable)
     assert {g["lr"] for g in groups} == {cfg.train.lr_lifelong, cfg.train.lr_lifelong_backbone}
@@ -178,7 +184,7 @@ def test_cross_attention_variant_prompts_reach_the_condition_tokens():
     s.register_skill("grasp_cube", 0)
     groups = s.setup_stage(1, "grasp_banana", 4)
     with_grad, trainable = _grads(s, cfg, groups)
-    assert with_grad == trainable == {f"pool.{x}.1" for x in ("P", "K", "A")}
+    assert with_grad == trainable == NEWEST
     # The second half of every layer's prompt changes the output through the cross-attention only.
     policy = s.policy.eval()
     obs = _batch(cfg)
@@ -208,7 +214,7 @@ def test_ppl_without_pretrained_prompts_starts_the_pool_at_the_first_new_skill()
     s.register_skill("grasp_banana", 4)
     groups = s.setup_stage(2, "press_button", 7)
     with_grad, _ = _grads(s, cfg, groups, skill_id=7)
-    assert with_grad == {f"pool.{x}.1" for x in ("P", "K", "A")}
+    assert with_grad == NEWEST
 
 
 def test_full_ppl_policy_runs_in_a_collector_on_the_tabletop_env():
@@ -358,7 +364,7 @@ def test_unfreeze_diagnostic_trains_the_new_components_and_exactly_the_named_par
     s.register_skill("grasp_cube", 0)
     groups = s.setup_stage(1, "grasp_banana", 4)
     with_grad, trainable = _grads(s, cfg, groups)
-    newest = {f"pool.{x}.1" for x in ("P", "K", "A")}
+    newest = NEWEST
     part_params = {n for n, _ in s.modules.named_parameters() if n.startswith(prefixes)}
     assert part_params and trainable == newest | part_params
     assert with_grad <= trainable and with_grad & part_params
@@ -419,7 +425,7 @@ def test_entity_state_encoder_gives_one_token_per_entity_and_step(method):
 @pytest.mark.parametrize(("targets", "must", "must_not"), [
     ("attention", ("self_attn.q_proj", "cross_attn.out_proj"), ("ffn.", "state_encoder", "head")),
     ("attention_ffn", ("self_attn.k_proj", "ffn.fc1"), ("state_encoder", "head")),
-    ("all", ("self_attn.v_proj", "ffn.fc2", "state_encoder.net.0", "text_proj.proj", "head"), ()),
+    ("all", ("self_attn.v_proj", "ffn.fc2", "state_encoder.", "text_proj.proj", "head"), ()),
 ])
 def test_lora_target_sets_adapt_the_named_layers_and_train_only_the_new_adapter(targets, must, must_not):
     cfg = load_config(["profile=smoke", "method=lora", f"baseline.lora_targets={targets}"])
