@@ -14,6 +14,11 @@ its windows (what the dataset did before it skipped the flow for methods that do
 the two settings side by side show what that costs. ``--obs state,image`` also times each method
 with the paper's observation (``policy.use_image=true policy.state=proprio``: the agent-view
 image history through the conv encoder, proprioception only), the cost of image observations.
+``--phase stage`` times a lifelong stage's step instead of pre-training's (what the method trains
+in a stage: PPL's new components, LoRA's adapter, everything for sequential); there
+``--obs image_cached`` is the image policy with the frozen encoder's features of the stage's frames
+computed once before the stage (``DemoDataset.cache_image_features``, what the stage loop does
+when a stage trains nothing of the encoder), against ``image``, the encoder run on every batch.
 
 ``--roofline`` prints, per method and observation, the floating-point operations of a training
 step's forward and backward pass (counted with ``torch.utils.flop_counter.FlopCounterMode``) split
@@ -29,7 +34,7 @@ collected into a temporary folder first (about a minute).
 Usage::
 
     python benchmarks/bench_train.py [--batch 64] [--repeats 30] [--methods multitask,ppl] [--flow both|auto|always]
-        [--optim for-loop,fused] [--obs state,image]
+        [--optim for-loop,fused] [--obs state,image,image_cached,entity,flat] [--phase pretrain|stage]
         [--demos runs/demos/<tag> --skill grasp_cube] [--roofline]
 """
 
@@ -64,7 +69,8 @@ def _demos(root: str | None, skill: str) -> Path:
 
 #: ``--obs`` choices: the policy's observation settings.
 OBSERVATIONS = {"state": [], "image": ["policy.use_image=true", "policy.state=proprio"],
-                "entity": ["policy.state_encoder=entity"]}
+                "image_cached": ["policy.use_image=true", "policy.state=proprio"],
+                "entity": ["policy.state_encoder=entity"], "flat": ["policy.state_encoder=flat"]}
 
 #: ``--roofline`` parts: a label and the strategy's submodules (by attribute path) that make it.
 PARTS = {"encoders": ("policy.state_encoder", "policy.image_encoder", "policy.text_proj"),
@@ -176,9 +182,22 @@ def _setup(method: str, root: Path, skill: str, batch: int, flow: str, obs: str)
 
 
 def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: str, impl: str,
-           obs: str = "state") -> dict[str, float]:
+           obs: str = "state", phase: str = "pretrain") -> dict[str, float]:
     cfg, strategy, ds, with_flow = _setup(method, root, skill, batch, flow, obs)
     groups = strategy.setup_pretrain()
+    if phase == "stage":
+        if not strategy.lifelong:
+            raise SystemExit(f"--phase stage: method {method} has no lifelong stages")
+        strategy.register_skill(skill, 0)
+        groups = strategy.setup_stage(1, skill, 0, data=ds)
+    if obs == "image_cached":
+        encoder = strategy.policy.image_encoder
+        if phase != "stage" or any(p.requires_grad for p in encoder.parameters()):
+            raise SystemExit(f"--obs image_cached: {method}'s {phase} trains the image encoder; "
+                             "only a stage that freezes it (ppl, lora) can cache its features")
+        t = time.perf_counter()
+        n = ds.cache_image_features(encoder)
+        print(f"  ({method}: {n} frames of {skill} encoded once in {time.perf_counter() - t:.1f} s before the stage)")
     optimizer, scheduler = make_optimizer(groups, cfg, total_steps=10_000, impl=impl)
     ema = EMA(strategy.modules, decay=cfg.policy.ema_decay)
     params = [p for g in optimizer.param_groups for p in g["params"]]
@@ -221,6 +240,8 @@ def main() -> None:
     parser.add_argument("--optim", default="for-loop,fused", help=f"AdamW implementations: {list(OPTIMIZER_IMPLS)}")
     parser.add_argument("--obs", default="state", help=f"policy observations: {list(OBSERVATIONS)}")
     parser.add_argument("--roofline", action="store_true", help="FLOPs, time and GFLOP/s per part of a step")
+    parser.add_argument("--phase", choices=("pretrain", "stage"), default="pretrain",
+                        help="time a pre-training step or a lifelong stage's step")
     args = parser.parse_args()
     bad = [o for o in args.obs.split(",") if o not in OBSERVATIONS]
     if bad:
@@ -237,13 +258,14 @@ def main() -> None:
                     print(f"{method:>10} {obs:>6} {part:>12} {gflop:8.3f} {ms:8.2f} {rate:8.1f} {rate / peak:8.1%}")
         return
     flows = ("always", "auto") if args.flow == "both" else (args.flow,)
-    print(f"batch {args.batch}, {torch.get_num_threads()} threads, median over {args.repeats} steps (ms)")
-    print(f"{'method':>10} {'obs':>6} {'flow':>7} {'AdamW':>8} {'data':>7} {'forward':>8} {'backward':>9} {'optim':>7} {'ema':>6} "
+    print(f"batch {args.batch}, {torch.get_num_threads()} threads, {args.phase} steps, "
+          f"median over {args.repeats} steps (ms)")
+    print(f"{'method':>10} {'obs':>12} {'flow':>7} {'AdamW':>8} {'data':>7} {'forward':>8} {'backward':>9} {'optim':>7} {'ema':>6} "
           f"{'step':>7} {'samples/s':>10}")
     for method in args.methods.split(","):
         for obs, flow, impl in [(o, f, i) for o in args.obs.split(",") for f in flows for i in args.optim.split(",")]:
-            m = _bench(method, root, args.skill, args.batch, args.repeats, flow, impl, obs)
-            print(f"{method:>10} {obs:>6} {('read' if m['flow read'] else 'skipped'):>7} {impl:>8} {m['data']:7.2f} {m['forward']:8.2f} "
+            m = _bench(method, root, args.skill, args.batch, args.repeats, flow, impl, obs, args.phase)
+            print(f"{method:>10} {obs:>12} {('read' if m['flow read'] else 'skipped'):>7} {impl:>8} {m['data']:7.2f} {m['forward']:8.2f} "
                   f"{m['backward']:9.2f} {m['optimizer']:7.2f} {m['ema']:6.2f} {m['step']:7.2f} "
                   f"{m['samples/s']:10.0f}")
 

@@ -72,6 +72,10 @@ EXPERT_ACTION = "expert_action"
 STATE_HISTORY = (OBSERVATION, "state_history")
 #: Image history for a diffusion actor that reads images, uint8 ``[n_obs_steps, 3, H, W]``.
 IMAGE_HISTORY = (OBSERVATION, "image_history")
+#: The image history through a frozen image encoder, float32 ``[n_obs_steps, D]``: what a training
+#: batch holds in place of ``IMAGE_HISTORY`` in a stage that trains nothing of the encoder
+#: (:meth:`ppl_rl.data.dataset.DemoDataset.cache_image_features`).
+IMAGE_FEATURES = (OBSERVATION, "image_features")
 #: Diffusion noise ``[B, horizon, A]`` and timesteps int64 ``[B]`` of a training batch, when the
 #: caller draws them (data-parallel training draws them for the global batch and gives each
 #: process its rows); absent, the loss draws them itself.

@@ -45,6 +45,7 @@ from ppl_rl.keys import (
     EXPERT_ACTION,
     FLOW,
     IMAGE,
+    IMAGE_FEATURES,
     IMAGE_HISTORY,
     SKILL_ID,
     STATE,
@@ -236,6 +237,8 @@ class DemoDataset:
         # MemoryMappedTensor subclass goes through its Python __getitem__ on every batch.
         self._flow = _view(data.get(FLOW)) if FLOW in data.keys(True, True) else None
         self._image = _view(data.get(IMAGE)) if IMAGE in data.keys(True, True) else None
+        #: Every stored frame through a frozen image encoder (:meth:`cache_image_features`).
+        self._image_features: torch.Tensor | None = None
         starts, lengths = _episode_bounds(self._episode)
         self.episode_starts, self.episode_lengths = starts, lengths
         self._stats: dict | None = None
@@ -336,12 +339,54 @@ class DemoDataset:
         if self.with_flow:
             # Memory-mapped and 16 kB a window at 64 px: read only for policies that use it.
             out[FLOW] = self._flow[last].float()
-        if self.with_image:
+        if self.with_image and self._image_features is not None:
+            out[IMAGE_FEATURES] = self._image_features[obs_idx]
+        elif self.with_image:
             out[IMAGE_HISTORY] = self._image[obs_idx]
         if self.text_embedding is not None:
             out[TEXT_EMBEDDING] = self.text_embedding.expand(b, -1)
         td = TensorDict(out, batch_size=[b])
         return td if self.device.type == "cpu" else td.to(self.device)
+
+    @torch.no_grad()
+    def cache_image_features(self, encoder: torch.nn.Module, batch_size: int = 256, progress: bool = False) -> int:
+        """Runs every stored frame through ``encoder`` once; batches then hold
+        :data:`~ppl_rl.keys.IMAGE_FEATURES` ``[B, n_obs, D]`` in place of ``IMAGE_HISTORY``.
+
+        For a training stage that trains nothing of the image encoder (its parameters frozen, and
+        the encoder a per-frame function with no dropout or augmentation, as
+        :class:`~ppl_rl.modules.encoders.ImageEncoder` is): each window's features are then what
+        the encoder would compute on its frames, but every frame is encoded once instead of once
+        per batch that draws it. The sampled windows (the generator's draws) are unchanged.
+
+        Returns:
+            The number of frames encoded.
+
+        Raises:
+            ValueError: the dataset reads no images, or the encoder has trainable parameters.
+        """
+        if not self.with_image or self._image is None:
+            raise ValueError(f"DemoDataset({self.skill!r}): no images read (with_image=False or none stored) "
+                             "to encode")
+        if any(p.requires_grad for p in encoder.parameters()):
+            raise ValueError("cache_image_features: the encoder has trainable parameters; cached features "
+                             "would go stale as it trains")
+        device = next(encoder.parameters()).device
+        chunks = []
+        starts = range(0, self._image.shape[0], batch_size)
+        if progress:
+            from tqdm.auto import tqdm
+
+            starts = tqdm(starts, desc=f"image features {self.skill}", leave=False)
+        for i in starts:
+            frames = self._image[i : i + batch_size].to(device)
+            chunks.append(encoder(frames[:, None])[:, 0].float())
+        self._image_features = torch.cat(chunks).to(self.device)
+        return int(self._image.shape[0])
+
+    def clear_image_features(self) -> None:
+        """Back to images in every batch (:meth:`cache_image_features` undone)."""
+        self._image_features = None
 
     def state_dict(self) -> dict[str, Any]:
         """Sampling state (the generator's), to resume a run with the same batches."""

@@ -237,9 +237,14 @@ class LifelongExperiment:
         """Trains lifelong stage ``k``, keeps its best checkpoint and marks the stage finished."""
         s, name = self.strategy, f"stage{k}"
         sampler = s.train_data(k, skill, current)
+        cached = self._cache_image_features(s, name, sampler, current)
         torch.manual_seed(phase_seed(self.cfg.seed, k, salt=1))
-        phase = self.trainer.train(name, s, groups, sampler, self.cfg.train.lifelong_steps, eval_skill=skill,
-                                   evaluate=lambda tag: self.evaluator.entry(skill, s.learn_mode, tag=tag))
+        try:
+            phase = self.trainer.train(name, s, groups, sampler, self.cfg.train.lifelong_steps, eval_skill=skill,
+                                       evaluate=lambda tag: self.evaluator.entry(skill, s.learn_mode, tag=tag))
+        finally:
+            if cached:
+                current.clear_image_features()
 
         def kept() -> dict:  # rank 0: the kept checkpoint's digest and test episodes
             best_eval = phase["history"][phase["best_segment"]]["eval"]
@@ -256,6 +261,19 @@ class LifelongExperiment:
         phase = self.ctx.on_main(kept)
         self.trainer.finish(name, s, phase)
         return phase
+
+    def _cache_image_features(self, s: Strategy, name: str, sampler, current) -> bool:
+        """A stage that trains nothing of the image encoder (PPL's, LoRA's on its default targets)
+        and samples the current skill's demos only reads each frame's features, encoded once
+        (:meth:`~ppl_rl.data.dataset.DemoDataset.cache_image_features`), instead of running the
+        encoder on every batch. Returns whether it did."""
+        encoder = s.policy.image_encoder
+        if (encoder is None or sampler is not current or self.trainer.finished(name)
+                or any(p.requires_grad for p in encoder.parameters())):
+            return False
+        n = current.cache_image_features(encoder, progress=self.progress)
+        log.info("%s: the frozen image encoder's features of %d frames cached for the stage", name, n)
+        return True
 
     # ------------------------------------------------------------------ a finished run's policy
     def restore(self, upto_stage: int | None = None) -> tuple[Strategy, list[str]]:

@@ -39,6 +39,7 @@ from ppl_rl.keys import (
     DIFFUSION_TIMESTEP,
     EPISODE_SEED,
     EPISODE_STEP,
+    IMAGE_FEATURES,
     IMAGE_HISTORY,
     IS_INIT,
     PROMPT,
@@ -320,7 +321,9 @@ class DiffusionPolicy(nn.Module):
         """Condition tokens ``[B, Tc, D]`` from an observation batch.
 
         ``state_map`` ``[B, S, S]`` (a prompt pool's :data:`~ppl_rl.keys.PROMPT_STATE_MAP`): the
-        state encoder reads ``s + W s`` of the normalised state ``s`` instead of ``s``.
+        state encoder reads ``s + W s`` of the normalised state ``s`` instead of ``s``. Given
+        :data:`~ppl_rl.keys.IMAGE_FEATURES` ``[B, n_obs, D]`` (the image history through this
+        policy's image encoder, computed earlier), they are the image tokens.
         """
         c = self.config
         state = _get(obs, STATE_HISTORY, f"[B, {c.n_obs_steps}, {c.state_dim}]")
@@ -335,13 +338,19 @@ class DiffusionPolicy(nn.Module):
                                  f"got {tuple(state_map.shape)}")
             state = state + torch.einsum("bij,btj->bti", state_map.to(state), state)
         tokens = [self.state_encoder(state)]
-        if self.image_encoder is not None:
+        features = None if self.image_encoder is None else _given(obs, IMAGE_FEATURES)
+        if self.image_encoder is not None and features is None:
             img = _get(obs, IMAGE_HISTORY, f"[B, {c.n_obs_steps}, *{c.image_shape}]")
             if img.shape[1:] != (c.n_obs_steps, *c.image_shape):
                 raise ValueError(
                     f"{IMAGE_HISTORY!r} must be [B, {c.n_obs_steps}, *{c.image_shape}], got {tuple(img.shape)}"
                 )
             tokens.append(self.image_encoder(img.to(self.device)))
+        elif self.image_encoder is not None:  # frozen-encoder features (IMAGE_FEATURES)
+            want = (state.shape[0], c.n_obs_steps, c.d_model)
+            if tuple(features.shape) != want:
+                raise ValueError(f"{IMAGE_FEATURES!r} must be {list(want)}, got {tuple(features.shape)}")
+            tokens.append(features.to(self.device).float())
         if self.text_proj is not None:
             text = _get(obs, TEXT_EMBEDDING, f"[B, {c.text_dim}]")
             tokens.append(self.text_proj(text.to(self.device).float()))

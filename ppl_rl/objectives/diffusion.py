@@ -15,6 +15,7 @@ from ppl_rl.keys import (
     ACTION,
     DIFFUSION_NOISE,
     DIFFUSION_TIMESTEP,
+    IMAGE_FEATURES,
     IMAGE_HISTORY,
     PROMPT,
     PROMPT_STATE_MAP,
@@ -150,7 +151,10 @@ class DiffusionLoss(LossModule):
         if self.policy.text_proj is not None:
             batch[TEXT_EMBEDDING] = tensordict.get(keys.text_embedding)
         if self.policy.image_encoder is not None:
-            batch[IMAGE_HISTORY] = tensordict.get(keys.image)
+            if IMAGE_FEATURES in tensordict.keys(True):  # a frozen encoder's cached features
+                batch[IMAGE_FEATURES] = tensordict.get(IMAGE_FEATURES)
+            else:
+                batch[IMAGE_HISTORY] = tensordict.get(keys.image)
         for key in (DIFFUSION_NOISE, DIFFUSION_TIMESTEP):  # drawn by the caller (data-parallel training)
             if key in tensordict.keys(True):
                 batch[key] = tensordict.get(key)

@@ -234,3 +234,36 @@ def test_episode_access(demo_root):
     assert not ep.is_memmap()
     with pytest.raises(IndexError):
         ds.episode(3)
+
+
+def test_cached_image_features_are_the_frozen_encoders_on_the_same_windows(demo_root):
+    from ppl_rl.keys import IMAGE_FEATURES
+    from ppl_rl.modules.actor import DiffusionPolicy
+    from ppl_rl.objectives.diffusion import DiffusionLoss
+
+    policy = DiffusionPolicy(state_dim=STATE_DIM, action_dim=ACTION_DIM, d_model=32, n_layers=1, horizon=4,
+                             n_action_steps=2, image_shape=(3, SIZE, SIZE))
+    policy.set_normalization_stats({"state": dict(min=-torch.ones(STATE_DIM), max=torch.ones(STATE_DIM)),
+                                    "action": dict(min=-torch.ones(ACTION_DIM), max=torch.ones(ACTION_DIM))})
+    plain = DemoDataset(demo_root, "grasp_cube", n_obs_steps=2, horizon=4, seed=3, with_image=True)
+    cached = DemoDataset(demo_root, "grasp_cube", n_obs_steps=2, horizon=4, seed=3, with_image=True)
+    with pytest.raises(ValueError, match="trainable parameters"):
+        cached.cache_image_features(policy.image_encoder)
+    policy.image_encoder.requires_grad_(False)
+    assert cached.cache_image_features(policy.image_encoder, batch_size=5) == sum(LENGTHS)
+    a, b = plain.sample(8), cached.sample(8)
+    assert IMAGE_HISTORY not in b.keys(True) and b[IMAGE_FEATURES].shape == (8, 2, 32)
+    assert torch.equal(a[STATE_HISTORY], b[STATE_HISTORY])  # the same windows
+    with torch.no_grad():
+        assert torch.allclose(b[IMAGE_FEATURES], policy.image_encoder(a[IMAGE_HISTORY]), atol=1e-5)
+    # The loss on either batch: the same draws of noise and step, the same value.
+    loss = DiffusionLoss(policy)
+    torch.manual_seed(0)
+    la = loss(a)["loss_diffusion"]
+    torch.manual_seed(0)
+    lb = loss(b)["loss_diffusion"]
+    assert torch.allclose(la, lb, atol=1e-6)
+    cached.clear_image_features()
+    assert IMAGE_HISTORY in cached.sample(2).keys(True)
+    with pytest.raises(ValueError, match="no images read"):
+        DemoDataset(demo_root, "grasp_cube", seed=0).cache_image_features(policy.image_encoder)
