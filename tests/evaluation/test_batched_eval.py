@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from ppl_rl.builders import make_policy_env, make_text_encoder
-from ppl_rl.config import load_config
+from ppl_rl.config import load_config, policy_state_dims
 from ppl_rl.evaluation import evaluate_policy
 from ppl_rl.lifelong.strategies import initial_strategy
 
@@ -37,6 +37,28 @@ def test_same_episodes_at_any_batch_size(ppl_policy):
         assert batched.seeds == one.seeds
         assert batched.successes == one.successes
         assert batched.episode_lengths == one.episode_lengths
+        assert batched.action_digests == one.action_digests, f"n_envs={n_envs}"
+
+
+@pytest.fixture(scope="module")
+def ppl_image_policy():
+    # The paper's observation: the image history and proprioception (the flow and the images
+    # rendered per env, in lock-step batches or one env at a time).
+    cfg = load_config(["profile=smoke", "method=ppl", "policy.use_image=true", "policy.state=proprio"])
+    torch.manual_seed(0)
+    text = make_text_encoder(cfg)
+    strategy = initial_strategy(cfg, text.embed_dim, {"press_button": 0},
+                                state_dim=len(policy_state_dims(cfg)), action_dim=4)
+    return cfg, lambda: strategy.eval_policy(text, "press_button", 0, mode="scoped")
+
+
+def test_image_policy_episodes_are_the_same_batched_and_one_at_a_time(ppl_image_policy):
+    cfg, make_policy = ppl_image_policy
+    one = _run(cfg, make_policy, None, episodes=6)
+    assert len(set(one.action_digests)) == 6
+    for n_envs in (6, 4):
+        batched = _run(cfg, make_policy, n_envs, episodes=6)
+        assert batched.successes == one.successes and batched.episode_lengths == one.episode_lengths
         assert batched.action_digests == one.action_digests, f"n_envs={n_envs}"
 
 
