@@ -14,8 +14,8 @@ import torch
 from demo_synth import write_skill
 
 from ppl_rl.config import load_config
-from ppl_rl.envs.sim import STATE_DIM
 from ppl_rl.data.dataset import DemoDataset, MultiSkillDataset, make_replay_subset
+from ppl_rl.envs.sim import STATE_DIM
 from ppl_rl.lifelong.strategies import STRATEGIES, make_strategy, unit_stats
 
 S, A, T = STATE_DIM, 7, 32  # the tabletop's state: the default entity encoder reads its layout

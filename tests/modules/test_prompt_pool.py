@@ -229,7 +229,7 @@ def test_state_maps_mix_by_the_weights_and_keep_old_skills_exact():
     pool = make_pool(3, state_dim=S)
     assert pool.out_keys == [PROMPT, PROMPT_WEIGHTS, PROMPT_STATE_MAP]
     query = torch.randn(4, DQ)
-    prompt, alpha, state_map = pool.compute_all(query)
+    _, _, state_map = pool.compute_all(query)
     assert state_map.shape == (4, S, S) and torch.count_nonzero(state_map) == 0  # zero at creation
     pool.register_skill(0)
     pool.expand(2)
