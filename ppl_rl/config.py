@@ -750,11 +750,8 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
     if cfg.train.lr_lifelong is None:
         # Stored resolved, so that a run's config.json names the learning rate it used.
         cfg.train.lr_lifelong = resolve_lifelong_lr(cfg)  # type: ignore[arg-type]
-    # The same for the state encoder and the state maps (a suite or method name checked first).
-    from ppl_rl.envs import list_suites
-
-    check_choice("env.suite", cfg.env.suite, list_suites())
-    check_choice("method", cfg.method, METHODS)
+    # The same for the state encoder and the state maps (an unknown suite or method resolves to
+    # flat / no maps, then validate_config names it).
     cfg.policy.state_encoder = resolve_state_encoder(cfg)  # type: ignore[arg-type]
     cfg.prompt.state_map = resolve_state_map(cfg)  # type: ignore[arg-type]
     validate_config(cfg)  # type: ignore[arg-type]
