@@ -173,6 +173,10 @@ class PromptConfig:
     #: encoder (docs/PPL.md, section 5: what the decomposition found the new skills lack). ``None``
     #: (default): true for the PPL methods, false for the others, resolved by :func:`load_config`.
     state_map: bool | None = field(default=None, metadata=LIFELONG_ONLY)
+    #: How a sample's state map is mixed (:data:`~ppl_rl.modules.prompt_pool.STATE_MAP_MIXES`):
+    #: ``pool``, from every component in its scope; ``own``, from the components its own stage
+    #: added only (docs/PPL.md, section 5).
+    state_map_mix: str = field(default="pool", metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -520,7 +524,7 @@ def check_policy_config(p: PolicyConfig, suite: Any, suite_name: str) -> None:
 def check_prompt_config(q: PromptConfig, method: str) -> None:
     """Checks ``prompt.*`` (``method``: the run's, which ``prompt.unfreeze`` must apply to)."""
     from ppl_rl.modules.attention import PROMPT_PLACEMENTS
-    from ppl_rl.modules.prompt_pool import NEW_COMPONENT_INITS, POOL_MODES
+    from ppl_rl.modules.prompt_pool import NEW_COMPONENT_INITS, POOL_MODES, STATE_MAP_MIXES
     from ppl_rl.modules.query import QUERY_TYPES
 
     if not (isinstance(q.prompt_length, int) and q.prompt_length >= 2 and q.prompt_length % 2 == 0):
@@ -538,6 +542,7 @@ def check_prompt_config(q: PromptConfig, method: str) -> None:
                                f"unknown part {part!r}; valid: {', '.join(UNFREEZE_PARTS)}")
     if not isinstance(q.state_map, bool):
         raise config_error("prompt.state_map", q.state_map, "must be true or false")
+    check_choice("prompt.state_map_mix", q.state_map_mix, STATE_MAP_MIXES, what="state map mix")
     if q.state_map and not method.startswith("ppl"):
         raise config_error("prompt.state_map", q.state_map,
                            f"maps belong to prompt components; only the PPL methods read it, not method={method}")
@@ -607,6 +612,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "train.lr_lifelong_backbone": 1e-4,  # read only by ppl_alg1, added with it
     "prompt.unfreeze": [],  # the decomposition diagnostic; nothing unfrozen before it
     "prompt.state_map": False,
+    "prompt.state_map_mix": "pool",
     "policy.state_encoder": "flat",
     "baseline.lora_targets": "attention",
 }

@@ -100,11 +100,14 @@ def cost_table(runs: Sequence[Mapping[str, Any]]) -> str:
 #: Quantities whose differences between methods the report bootstraps: per-episode successes of
 #: the kept FWT checkpoints (on the episodes that chose them, and on the test episodes), and of
 #: the pre-trained policy on the pre-training skills.
-QUANTITIES = ("fwt", "fwt_test", "pretrain")
+#: ``auc`` and ``final`` are per-episode successes too: a lifelong skill's kept checkpoint and
+#: its evaluations after every later stage, averaged per episode (LIBERO's AUC), and every skill
+#: after the last stage (the final success over all skills).
+QUANTITIES = ("fwt", "fwt_test", "auc", "final", "pretrain")
 #: Comparisons of the report, ``(row, against, quantities)``, made where both rows ran: the
 #: paper's goals (PPL against LoRA and sequential on new skills; PPL >= MoE >= DiT in
 #: pre-training; the text-flow query against the text-only one; pre-trained prompts against none).
-_LIFELONG = ("fwt", "fwt_test")
+_LIFELONG = ("fwt", "fwt_test", "auc", "final")
 COMPARISONS = (("ppl", "lora", _LIFELONG), ("ppl", "sequential", _LIFELONG), ("ppl", "er", _LIFELONG),
                ("lora", "sequential", _LIFELONG), ("ppl", "ppl_text", (*_LIFELONG, "pretrain")),
                ("ppl", "ppl_no_pretrain_prompts", (*_LIFELONG, "pretrain")),
@@ -125,6 +128,8 @@ def episode_successes(run: Mapping[str, Any], quantity: str) -> tuple[np.ndarray
     """
     if quantity == "pretrain":
         entries = [run["pretrain"]["per_skill"][sk] for sk in run["skills"]["pretrain"]]
+    elif quantity in ("auc", "final"):
+        return _transfer_successes(run, quantity)
     elif quantity in ("fwt", "fwt_test"):
         stages = run["stages"][1:]
         if not stages or not run["lifelong"]:
@@ -137,9 +142,45 @@ def episode_successes(run: Mapping[str, Any], quantity: str) -> tuple[np.ndarray
             return None
     else:
         raise ValueError(f"unknown quantity {quantity!r}; valid: {QUANTITIES}")
+    return _stack(run, entries, [list(e["seeds"]) for e in entries])
+
+
+def _checkpoint_mode(run: Mapping[str, Any]) -> str:
+    """The mode the FWT checkpoints were evaluated in (PPL: the first of ``prompt.modes``)."""
+    first = run["stages"][1]["checkpoints"][0]
+    return first.get("mode") or next(iter(run["lifelong"]))
+
+
+def _transfer_successes(run: Mapping[str, Any], quantity: str) -> tuple[np.ndarray, list[list[int]]] | None:
+    # ``per_stage[i]``: stage i+1's evaluations of the skills before it; a stage's own skill is its
+    # kept checkpoint. Both in the mode of the FWT checkpoints, so every quantity reads one policy.
+    stages = run["stages"][1:]
+    if not stages or not run["lifelong"]:
+        return None
+    lr = run["lifelong"].get(_checkpoint_mode(run))
+    if not lr or "per_stage" not in lr:
+        return None
+    kept = [st["checkpoints"][st["best_segment"]] for st in stages]
+    per_stage = lr["per_stage"]
+    if quantity == "final":
+        skills = [*run["skills"]["pretrain"], *[st["skills"][0] for st in stages[:-1]]]
+        rows = [per_stage[-1][sk] for sk in skills] + [kept[-1]]
+        return _stack(run, rows, [list(e["seeds"]) for e in rows])
+    rows, seeds = [], []
+    for k, st in enumerate(stages):
+        later = [per_stage[tau][st["skills"][0]] for tau in range(k + 1, len(stages))]
+        entries = [kept[k], *later]
+        if any(list(e["seeds"]) != list(kept[k]["seeds"]) for e in later):
+            raise ValueError(f"{run['method']}: {st['skills'][0]}'s evaluations start from different states")
+        rows.append({"successes": np.mean([e["successes"] for e in entries], axis=0)})
+        seeds.append(list(kept[k]["seeds"]))
+    return _stack(run, rows, seeds)
+
+
+def _stack(run: Mapping[str, Any], entries: Sequence[Mapping[str, Any]], seeds: list[list[int]]):
     if len({len(e["successes"]) for e in entries}) != 1:
         raise ValueError(f"{run['method']}: skills with different episode counts cannot be bootstrapped together")
-    return np.array([e["successes"] for e in entries], dtype=np.float64), [list(e["seeds"]) for e in entries]
+    return np.array([e["successes"] for e in entries], dtype=np.float64), seeds
 
 
 def paired_bootstrap(a: Sequence[np.ndarray], b: Sequence[np.ndarray], n_boot: int = 10000, seed: int = 0,

@@ -67,6 +67,34 @@ def test_table_reads_the_kept_checkpoints_and_refuses_other_initial_states():
         episode_successes(ppl, "bwt")
 
 
+def test_auc_and_final_success_read_each_skill_after_every_later_stage():
+    # Two lifelong skills s0, s1 and one pre-training skill p, 2 episodes each, scoped checkpoints.
+    def run(method, kept, later_s0, final_p):
+        r = _run(method, 0, kept, states=[[5, 6], [5, 6]])
+        for k, st in enumerate(r["stages"][1:]):
+            st["skills"] = [f"s{k}"]
+            for c in st["checkpoints"]:
+                c["mode"] = "scoped"
+        ev = lambda s: {"successes": s, "seeds": [5, 6]}  # noqa: E731
+        per_stage = [{"p": ev([1, 1])}, {"p": ev(final_p), "s0": ev(later_s0)}]
+        r["lifelong"] = {"open": {}, "scoped": {"per_stage": per_stage}}
+        return r
+
+    a = run("ppl", [[1, 1], [1, 0]], later_s0=[1, 0], final_p=[1, 1])
+    b = run("er", [[1, 1], [0, 0]], later_s0=[0, 0], final_p=[0, 1])
+    auc, seeds = episode_successes(a, "auc")
+    # s0: the mean of its kept checkpoint and its evaluation after s1; s1: its kept checkpoint.
+    assert auc.tolist() == [[1.0, 0.5], [1.0, 0.0]] and seeds == [[5, 6], [5, 6]]
+    final, _ = episode_successes(a, "final")
+    assert final.tolist() == [[1, 1], [1, 0], [1, 0]]  # p and s0 after the last stage, then s1
+    table = difference_table([a, b], n_boot=200)
+    assert "| ppl - er | auc | 1 | 2 | +0.375 |" in table
+    assert "| ppl - er | final | 1 | 2 | +0.500 |" in table
+    b["lifelong"]["scoped"]["per_stage"][1]["s0"]["seeds"] = [7, 8]
+    with pytest.raises(ValueError, match="different states"):
+        episode_successes(b, "auc")
+
+
 def test_a_labelled_variant_is_compared_with_its_method_row():
     from ppl_rl.study import variant_comparisons
 

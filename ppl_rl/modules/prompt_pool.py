@@ -32,6 +32,9 @@ from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_STATE_MAP, PROMPT_WEIGHTS, 
 from ppl_rl.seeds import POOL_SEED_FACTOR
 
 POOL_MODES = ("open", "scoped")
+#: How a sample's state map is mixed: ``pool`` from every component in its scope (``sum alpha_m
+#: O_m``), ``own`` from the newest chunk in its scope only (the components its own stage added).
+STATE_MAP_MIXES = ("pool", "own")
 #: Initialisations of an expansion's components (:meth:`PrimitivePromptPool.expand`).
 NEW_COMPONENT_INITS = ("random", "query")
 
@@ -116,6 +119,11 @@ class PrimitivePromptPool(TensorDictModuleBase):
         seed: seed of the initialisation (and of later expansions). Default 0.
         state_dim: ``S > 0`` gives every component a state map ``O_m [S, S]``, zero at creation
             (``O``, one entry per chunk like ``P``). Default 0: none.
+        state_map_mix: how a sample's map is mixed (:data:`STATE_MAP_MIXES`): ``"pool"``
+            (default) from every component in its scope, ``"own"`` from the newest chunk in its
+            scope only, i.e. the components its own stage added (in ``"open"`` mode, the newest
+            chunk of the pool). With ``"own"``, later skills' maps never act on an old skill's
+            state and earlier skills' maps never act on a new one's.
 
     Example:
         >>> import torch
@@ -142,11 +150,15 @@ class PrimitivePromptPool(TensorDictModuleBase):
         scope_key: NestedKey = SKILL_ID,
         seed: int = 0,
         state_dim: int = 0,
+        state_map_mix: str = "pool",
     ) -> None:
         super().__init__()
         if int(state_dim) < 0:
             raise ValueError(f"PrimitivePromptPool: state_dim must be >= 0, got {state_dim}")
+        if state_map_mix not in STATE_MAP_MIXES:
+            raise ValueError(f"PrimitivePromptPool: state_map_mix must be one of {STATE_MAP_MIXES}, got {state_map_mix!r}")
         self.state_dim = int(state_dim)
+        self.state_map_mix = state_map_mix
         for name, value in {
             "n_components": n_components,
             "n_layers": n_layers,
@@ -327,8 +339,11 @@ class PrimitivePromptPool(TensorDictModuleBase):
         prompt = _mix(alpha, P.reshape(P.shape[0], -1), exact).reshape(q.shape[0], *P.shape[1:])
         state_map = None
         if self.state_dim:
-            O = torch.cat([c[3] for c in chunks])
-            state_map = _mix(alpha, O.reshape(O.shape[0], -1), exact).reshape(q.shape[0], *O.shape[1:])
+            if self.state_map_mix == "own":  # the newest chunk in scope: the skill's own stage
+                O, a = chunks[-1][3], alpha[:, alpha.shape[1] - chunks[-1][3].shape[0]:]
+            else:
+                O, a = torch.cat([c[3] for c in chunks]), alpha
+            state_map = _mix(a, O.reshape(O.shape[0], -1), exact).reshape(q.shape[0], *O.shape[1:])
         return prompt, alpha, state_map
 
     def compute(

@@ -224,6 +224,35 @@ def test_chunks_in_scope():
         pool.chunks_in_scope(5)
 
 
+def test_own_state_maps_read_only_the_chunk_of_the_skills_own_stage():
+    S = 4
+    pool = make_pool(3, state_dim=S, state_map_mix="own")
+    pool.register_skill(0)
+    for skill in (1, 2):
+        pool.expand(2)
+        pool.register_skill(skill)
+    with torch.no_grad():
+        for o in pool.O:
+            o.normal_()
+    query = torch.randn(3, DQ)
+    _, alpha, maps = pool.compute_all(query, torch.tensor([0, 1, 2]), mode="scoped")
+    bounds = {0: (0, 3), 1: (3, 5), 2: (5, 7)}  # each skill's own chunk, not its whole scope
+    for b, (lo, hi) in bounds.items():
+        want = torch.einsum("m,mij->ij", alpha[b, lo:hi], pool.O[b])
+        assert torch.allclose(maps[b], want, atol=1e-5)
+    # Changing an earlier skill's maps leaves a later skill's map alone (and the reverse, by scope).
+    before = maps.clone()
+    with torch.no_grad():
+        pool.O[1].normal_()
+    after = pool.compute_all(query, torch.tensor([0, 1, 2]), mode="scoped")[2]
+    assert torch.equal(after[[0, 2]], before[[0, 2]]) and not torch.equal(after[1], before[1])
+    # Open mode (no skill known): the newest chunk's maps.
+    _, a_open, m_open = pool.compute_all(query)
+    assert torch.allclose(m_open, torch.einsum("bm,mij->bij", a_open[:, 5:], pool.O[2]), atol=1e-5)
+    with pytest.raises(ValueError, match="state_map_mix"):
+        make_pool(3, state_dim=S, state_map_mix="all")
+
+
 def test_state_maps_mix_by_the_weights_and_keep_old_skills_exact():
     S = 5
     pool = make_pool(3, state_dim=S)

@@ -44,7 +44,7 @@ class PPLStrategy(Strategy):
         self.pool = PrimitivePromptPool(
             n0, n_layers=cfg.policy.n_layers, prompt_length=length, embed_dim=cfg.policy.d_model,
             query_dim=pc.query_dim, seed=cfg.seed, prompt_init_std=initial_prompt_std(cfg),
-            state_dim=state_dim if pc.state_map else 0,
+            state_dim=state_dim if pc.state_map else 0, state_map_mix=pc.state_map_mix,
         )
         #: The pool takes part once it holds trained components (always, with pre-trained prompts).
         self.pool_active = self.pretrain_prompts
