@@ -74,9 +74,24 @@ OUTSIDE_POLICY_MODULE: dict[str, Any] = {"outside_policy_module": True}
 
 @dataclass
 class EnvConfig:
+    #: A registered suite (``tabletop``, ``metaworld``, ``libero_goal``, ...), or ``libero``: the
+    #: LIBERO benchmark ``env.libero_suite`` (stored resolved in ``config.json``).
     suite: str = "tabletop"
     image_size: int = 64
     lighting: str = "warm"
+    #: The LIBERO benchmark ``env.suite=libero`` names: ``libero_goal`` (the paper's),
+    #: ``libero_object``, ``libero_spatial`` or ``libero_10``.
+    libero_suite: str = "libero_goal"
+
+
+def resolve_suite(e: Any, prefix: str = "env.") -> str:
+    """``env.suite``, with ``libero`` resolved to ``env.libero_suite`` (checked)."""
+    if e.suite != "libero":
+        return e.suite
+    from ppl_rl.envs.libero import LIBERO_SUITES
+
+    check_choice(f"{prefix}libero_suite", e.libero_suite, LIBERO_SUITES, what="LIBERO benchmark")
+    return e.libero_suite
 
 
 @dataclass
@@ -615,6 +630,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "prompt.state_map_mix": "pool",
     "policy.state_encoder": "flat",
     "baseline.lora_targets": "attention",
+    "env.libero_suite": "libero_goal",  # read only with env.suite=libero, resolved at load
 }
 
 
@@ -753,6 +769,7 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
         cfg = OmegaConf.merge(base, PROFILE_OVERRIDES[profile], {"profile": profile}, extra, cli)
     except Exception as err:  # omegaconf raises ConfigKeyError / ValidationError subclasses
         raise _merge_error(err, overrides) from err
+    cfg.env.suite = resolve_suite(cfg.env)
     if cfg.train.lr_lifelong is None:
         # Stored resolved, so that a run's config.json names the learning rate it used.
         cfg.train.lr_lifelong = resolve_lifelong_lr(cfg)  # type: ignore[arg-type]

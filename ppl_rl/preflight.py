@@ -73,7 +73,7 @@ def check_demos(cfg: Config, run_dir: Path | None = None) -> None:
     """
     from ppl_rl.builders import demo_root
     from ppl_rl.data.storage import open_demo_folder, skill_dir
-    from ppl_rl.envs import ACTION_DIM, get_suite
+    from ppl_rl.envs import get_suite
     from ppl_rl.keys import ACTION, FLOW, IMAGE, STATE
     from ppl_rl.lifelong.data import run_skills
     from ppl_rl.lifelong.strategies import strategy_class
@@ -107,9 +107,9 @@ def check_demos(cfg: Config, run_dir: Path | None = None) -> None:
                                f"{cfg.env.suite} env's are {_shape([env_state])} (policy.state={cfg.policy.state}); "
                                f"collect the demos for this suite, or point data.root at demos of its layout")
         action = tuple(data[ACTION].shape[1:])
-        if action != (ACTION_DIM,):
+        if action != (suite.action_dim,):
             raise config_error("env.suite", cfg.env.suite, f"{where} holds actions {_shape(action)} per step, the "
-                               f"{cfg.env.suite} env takes {_shape([ACTION_DIM])}; collect the demos for this "
+                               f"{cfg.env.suite} env takes {_shape([suite.action_dim])}; collect the demos for this "
                                f"suite, or point data.root at demos of its layout")
         if not reads:
             continue

@@ -8,7 +8,7 @@ members (the simulator interface):
 
 - ``_seed_sim(seed)``: seeds the initial-state generator;
 - ``_begin_sim() -> bool``: draws the next initial state; returns the success flag;
-- ``_advance_sim(action) -> bool``: applies one float32 ``[ACTION_DIM]`` action; returns success;
+- ``_advance_sim(action) -> bool``: applies one float32 ``[action_dim]`` action; returns success;
 - ``state() -> np.ndarray``: the float32 ``[state_dim]`` state;
 - ``set_lights(colours)``: the ``[4, 3]`` light colours (key, fill, ambient, head);
 - ``render_model``, ``render_data``, ``camera``: the MuJoCo model, data and camera drawn.
@@ -74,9 +74,9 @@ assert keys.STATE[0] == keys.IMAGE[0] == keys.OBSERVATION
 
 
 def skill_specs(state_dim: int, image_size: int, render: bool, instruction: str,
-                device: torch.device) -> dict[str, Composite | Bounded | Unbounded]:
-    """The specs of a skill env of batch size ``[]``: ``observation_spec``, ``action_spec``,
-    ``reward_spec`` and ``done_spec`` (the keys every suite shares)."""
+                device: torch.device, action_dim: int = ACTION_DIM) -> dict[str, Composite | Bounded | Unbounded]:
+    """The specs of a skill env of batch size ``[]``: ``observation_spec``, ``action_spec``
+    (``[action_dim]`` in ``[-1, 1]``), ``reward_spec`` and ``done_spec`` (the keys every suite shares)."""
     obs = {_STATE_LEAF: Unbounded(shape=(state_dim,), dtype=torch.float32, device=device)}
     if render:
         s = image_size
@@ -92,7 +92,7 @@ def skill_specs(state_dim: int, image_size: int, render: bool, instruction: str,
             },
             device=device,
         ),
-        "action_spec": Bounded(-1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32, device=device),
+        "action_spec": Bounded(-1.0, 1.0, shape=(action_dim,), dtype=torch.float32, device=device),
         "reward_spec": Unbounded(shape=(1,), dtype=torch.float32, device=device),
         "done_spec": Composite(
             {k: Categorical(2, shape=(1,), dtype=torch.bool, device=device)
@@ -108,7 +108,7 @@ class SkillEnv(EnvBase):
     Observations: ``keys.STATE`` float32 ``[state_dim]``; ``keys.IMAGE`` uint8 ``[3, H, W]`` from
     the agent-view camera (only if ``render``); ``keys.INSTRUCTION`` (``NonTensor`` string);
     ``keys.SKILL_ID`` int64 ``[1]``; ``keys.SUCCESS`` bool ``[1]``. Action: float32
-    ``[ACTION_DIM]`` in ``[-1, 1]``. Reward is 1 on success, else 0; an episode terminates on
+    ``[action_dim]`` in ``[-1, 1]``. Reward is 1 on success, else 0; an episode terminates on
     success and is truncated at the skill's horizon.
 
     Episodes are counted from the seed (:attr:`episode_index`), so that experts can key their
@@ -126,13 +126,19 @@ class SkillEnv(EnvBase):
         device: device of the output tensors.
         suite_name: name of the suite the skill comes from (:func:`~ppl_rl.envs.make_expert`
             finds the suite's expert by it).
+        action_dim: width of the action. Default :data:`ACTION_DIM` (the tabletop's and
+            Meta-World's ``(dx, dy, dz, gripper)``; LIBERO's is 7).
     """
 
     #: Set by a subclass: the camera drawn (a name in :attr:`render_model`).
     camera: str = "agentview"
+    #: Set by a subclass whose datasets store frames upside down (OpenGL's row order, LIBERO's
+    #: ``macros_image_convention == "opengl"``): its frames are flipped the same way, so that the
+    #: env and the suite's files give a policy the same images.
+    flip_image: bool = False
 
     def __init__(self, skill: SkillSpec, state_dim: int, image_size: int, lighting: str, render: bool,
-                 device: str | torch.device, suite_name: str) -> None:
+                 device: str | torch.device, suite_name: str, action_dim: int = ACTION_DIM) -> None:
         if not isinstance(image_size, int) or image_size < 8:
             raise ValueError(f"image_size must be an int >= 8, got {image_size!r}.")
         super().__init__(device=device, batch_size=_EMPTY)
@@ -142,7 +148,7 @@ class SkillEnv(EnvBase):
         self.render_images = bool(render)
         self.lighting = LightingSchedule(lighting, skill.horizon)
         self.state_dim = state_dim
-        self.action_dim = ACTION_DIM
+        self.action_dim = int(action_dim)
         self._renderer = None
         self._frame = np.empty((image_size, image_size, 3), dtype=np.uint8)
         self.seed_value = 0
@@ -156,7 +162,7 @@ class SkillEnv(EnvBase):
         if self.render_images:
             self._renderer = mujoco.Renderer(self.render_model, self.image_size, self.image_size)
         for name, spec in skill_specs(self.state_dim, self.image_size, self.render_images,
-                                      self.skill.instruction, self.device).items():
+                                      self.skill.instruction, self.device, self.action_dim).items():
             setattr(self, name, spec)
         self._set_seed(seed if seed is not None else 0)
 
@@ -200,7 +206,7 @@ class SkillEnv(EnvBase):
         return bool(self._begin_sim())
 
     def advance(self, action: np.ndarray) -> tuple[bool, bool]:
-        """Applies one ``[ACTION_DIM]`` action to the simulator; returns ``(success, truncated)``."""
+        """Applies one ``[action_dim]`` action to the simulator; returns ``(success, truncated)``."""
         success = bool(self._advance_sim(action))
         self.step_count += 1
         return success, self.step_count >= self.skill.horizon and not success
@@ -214,11 +220,12 @@ class SkillEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(keys.ACTION)
-        if not isinstance(action, torch.Tensor) or action.shape != (ACTION_DIM,) or action.dtype != torch.float32:
+        if not isinstance(action, torch.Tensor) or action.shape != (self.action_dim,) or \
+                action.dtype != torch.float32:
             got = (f"shape={tuple(action.shape)}, dtype={action.dtype}" if isinstance(action, torch.Tensor)
                    else type(action).__name__)
             raise ValueError(f"{type(self).__name__} expects {keys.ACTION!r} as Bounded(low=-1, high=1, "
-                             f"shape=({ACTION_DIM},), dtype=torch.float32); got {got}.")
+                             f"shape=({self.action_dim},), dtype=torch.float32); got {got}.")
         success, truncated = self.advance(action.detach().cpu().numpy())
         # One allocation for all per-step flags (small-tensor creation dominates the step cost).
         flags = torch.tensor([[success], [success], [truncated], [success or truncated]],
@@ -241,6 +248,8 @@ class SkillEnv(EnvBase):
             self.set_lights(self.lighting(self.step_count))
         self._renderer.update_scene(self.render_data, camera=self.camera)
         self._renderer.render(out=out)
+        if self.flip_image:
+            out[:] = out[::-1].copy()
 
     def _render_image(self) -> torch.Tensor:
         self.render_into(self._frame)

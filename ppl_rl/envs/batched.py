@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from ppl_rl import keys
-from ppl_rl.envs.base import ACTION_DIM, SkillEnv, observation_tensordict, skill_specs
+from ppl_rl.envs.base import SkillEnv, observation_tensordict, skill_specs
 
 __all__ = ["SkillBatchEnv"]
 
@@ -87,7 +87,7 @@ class SkillBatchEnv(EnvBase):
         if self.render_images:
             self._renderer = mujoco.Renderer(first.render_model, self.image_size, self.image_size)
         self.state_dim = first.state_dim
-        self.action_dim = ACTION_DIM
+        self.action_dim = first.action_dim
         self._frames = np.zeros((n_envs, self.image_size, self.image_size, 3), dtype=np.uint8)
         self._states = np.zeros((n_envs, self.state_dim), dtype=np.float32)
         self._done = np.zeros(n_envs, dtype=bool)
@@ -95,9 +95,9 @@ class SkillBatchEnv(EnvBase):
         self._truncated = np.zeros(n_envs, dtype=bool)
         self._skill_id = torch.full((n_envs, 1), self.skill.index, dtype=torch.int64, device=self.device)
         one = skill_specs(self.state_dim, self.image_size, self.render_images, self.skill.instruction,
-                          torch.device("cpu"))
+                          torch.device("cpu"), self.action_dim)
         self.observation_spec = one["observation_spec"].expand(n_envs).to(self.device)
-        self.action_spec = one["action_spec"].expand(n_envs, ACTION_DIM).to(self.device)
+        self.action_spec = one["action_spec"].expand(n_envs, self.action_dim).to(self.device)
         self.reward_spec = one["reward_spec"].expand(n_envs, 1).to(self.device)
         self.done_spec = one["done_spec"].expand(n_envs).to(self.device)
         self._set_seed(seed)
@@ -130,6 +130,8 @@ class SkillBatchEnv(EnvBase):
                 self._lights = np.array(lights, copy=True)
             self._renderer.update_scene(env.render_data, camera=env.camera)
             self._renderer.render(out=self._frames[i])
+            if env.flip_image:
+                self._frames[i] = self._frames[i][::-1].copy()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         for i in np.flatnonzero(self._mask(tensordict, "_reset")):
@@ -141,12 +143,12 @@ class SkillBatchEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(keys.ACTION)
-        if not isinstance(action, torch.Tensor) or action.shape != (self.n_envs, ACTION_DIM) or \
+        if not isinstance(action, torch.Tensor) or action.shape != (self.n_envs, self.action_dim) or \
                 action.dtype != torch.float32:
             got = (f"shape={tuple(action.shape)}, dtype={action.dtype}" if isinstance(action, torch.Tensor)
                    else type(action).__name__)
             raise ValueError(f"{type(self).__name__} expects {keys.ACTION!r} float32 of shape "
-                             f"({self.n_envs}, {ACTION_DIM}); got {got}.")
+                             f"({self.n_envs}, {self.action_dim}); got {got}.")
         actions = action.detach().cpu().numpy()
         for i in np.flatnonzero(self._mask(tensordict, "_step")):
             self._success[i], self._truncated[i] = self.envs[i].advance(actions[i])

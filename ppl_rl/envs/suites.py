@@ -35,6 +35,10 @@ class Suite:
     #: The state dimensions that are proprioception (the robot's own; no object pose), read by a
     #: policy with ``policy.state=proprio``; ``None``: the suite does not say.
     proprio_dims: tuple[int, ...] | None = None
+    #: Width of the action every skill of the suite takes.
+    action_dim: int = 4
+    #: Fixed initial states per skill (:attr:`SuiteEntry.fixed_initial_states`); 0: none.
+    fixed_initial_states: int = 0
 
     def __post_init__(self) -> None:
         for i, s in enumerate(self.skills):
@@ -88,6 +92,10 @@ class SuiteEntry:
             ``None``: the suite does not say.
         missing: ``() -> why the suite cannot run here (one line, naming the install) or None``;
             ``None``: the suite needs no optional install.
+        action_dim: width of the suite's action. Default 4 (``(dx, dy, dz, gripper)``).
+        fixed_initial_states: ``n > 0``: every skill has ``n`` fixed initial states, env seeds
+            ``0 .. n-1``, and its evaluation episodes start from them in order (LIBERO's protocol;
+            test episodes and demonstrations keep seeded sampled states). Default 0: none.
     """
 
     name: str
@@ -98,6 +106,8 @@ class SuiteEntry:
     state_bounds: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None
     proprio_dims: tuple[int, ...] | None = None
     missing: Callable[[], str | None] | None = None
+    action_dim: int = 4
+    fixed_initial_states: int = 0
 
     def build_batch_env(self, skill: SkillSpec, n_envs: int, *, render: bool = True, seed: int | None = None,
                         device: str | torch.device = "cpu", **env_kwargs: Any):
@@ -135,7 +145,8 @@ def suite_entry(name: str) -> SuiteEntry:
 
 #: The built-in suites: ``(name, module)``; the module registers the suite's entry when imported
 #: (Meta-World's module imports Meta-World itself only when one of its envs or skills is built).
-_BUILTIN = (("tabletop", "ppl_rl.envs.tabletop"), ("metaworld", "ppl_rl.envs.metaworld"))
+_BUILTIN = (("tabletop", "ppl_rl.envs.tabletop"), ("metaworld", "ppl_rl.envs.metaworld"),
+            *((name, "ppl_rl.envs.libero") for name in ("libero_goal", "libero_object", "libero_spatial", "libero_10")))
 
 
 def _load_builtin() -> None:
@@ -176,4 +187,5 @@ def get_suite(name: str) -> Suite:
     missing = suite_unavailable(name)
     if missing:
         raise ModuleNotFoundError(missing)
-    return Suite(name, entry.skills(), state_bounds=entry.state_bounds, proprio_dims=entry.proprio_dims)
+    return Suite(name, entry.skills(), state_bounds=entry.state_bounds, proprio_dims=entry.proprio_dims,
+                 action_dim=entry.action_dim, fixed_initial_states=entry.fixed_initial_states)

@@ -98,8 +98,16 @@ def _skill_code(skill: int | str) -> int:
     raise TypeError(f"skill must be an int index or a str name, got {type(skill).__name__}.")
 
 
+#: The evaluation seed that means "the suite's fixed initial states, in order" (LIBERO's
+#: protocol: episode ``e`` starts from fixed state ``e``; :attr:`SuiteEntry.fixed_initial_states`).
+FIXED_STATES_SEED = -1
+
+
 def episode_seeds(seed: int, skill: int | str, n_episodes: int) -> list[int]:
     """The env seeds of the ``n_episodes`` evaluation initial states of ``skill``.
+
+    With ``seed`` :data:`FIXED_STATES_SEED`, the seeds are ``0 .. n_episodes - 1``: on a suite
+    with fixed initial states (LIBERO), seed ``e`` is fixed state ``e``.
 
     Episode ``e`` gets ``SeedSequence([EVAL_STREAM, seed, skill, e]).generate_state(1)[0]`` (a
     32-bit seed): the list for ``n`` episodes is a prefix of the list for ``n + 1``, and seeds of
@@ -117,6 +125,8 @@ def episode_seeds(seed: int, skill: int | str, n_episodes: int) -> list[int]:
     """
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be > 0, got {n_episodes}.")
+    if seed == FIXED_STATES_SEED:
+        return list(range(n_episodes))
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}.")
     code = _skill_code(skill)

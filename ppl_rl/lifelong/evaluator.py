@@ -80,6 +80,7 @@ class StageEvaluator:
         unless given); returns the ``EvalResult``. With ``eval.workers > 1`` the episodes are split
         over that many worker processes (the same result, bit for bit)."""
         from ppl_rl.evaluation import EvalWorkers, evaluate_policy, evaluate_policy_parallel
+        from ppl_rl.evaluation.evaluate import FIXED_STATES_SEED
 
         cfg = self.cfg
         # seed=None: the evaluator reseeds the global generator at every episode, so each episode
@@ -87,7 +88,11 @@ class StageEvaluator:
         policy = self._policy(skill, mode, seed=None)
         n = episodes or cfg.eval.episodes
         videos = min(cfg.eval.videos, n)
-        seed = cfg.eval.seed if seed is None else seed
+        if seed is None:  # the scored episodes: on LIBERO, its fixed initial states in order
+            fixed = self.suite.fixed_initial_states
+            if fixed and n > fixed:
+                raise ValueError(f"eval.episodes={n}: {cfg.env.suite} has {fixed} fixed initial states per task")
+            seed = FIXED_STATES_SEED if fixed else cfg.eval.seed
         run = {"skill": self.data.skill_ids[skill], "progress": self.progress,
                "desc": f"eval {skill} ({mode})", "n_video": videos,
                "video_dir": self.video_root / tag / mode if videos else None}

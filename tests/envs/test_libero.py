@@ -1,0 +1,219 @@
+"""Tests of the LIBERO suites (ppl_rl.envs.libero).
+
+LIBERO is an optional install (``bash scripts/install.sh libero,test`` makes ``.venv-libero``):
+the tests that build its envs run there and are skipped where it is not importable. The
+config-validation tests run everywhere; where LIBERO is installed they hide it for the test.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from ppl_rl import keys
+from ppl_rl.config import ConfigError, load_config
+from ppl_rl.envs import get_suite, list_suites, make_env, suite_unavailable
+from ppl_rl.evaluation.evaluate import FIXED_STATES_SEED, episode_seeds
+
+TASK = "turn_on_the_stove"
+
+
+@pytest.fixture(scope="module")
+def libero():
+    return pytest.importorskip("libero.libero", reason="LIBERO is not installed here "
+                                                       "(bash scripts/install.sh libero,test installs it)")
+
+
+@pytest.fixture(scope="module")
+def suite(libero):
+    return get_suite("libero_goal")
+
+
+@pytest.fixture(scope="module")
+def env(libero, suite):
+    e = make_env(suite="libero_goal", skill=TASK, render=True, image_size=32, seed=0)
+    yield e
+    e.close()
+
+
+# --- without LIBERO: the one clear line ----------------------------------------------------------
+def test_selecting_libero_without_it_is_one_config_line(monkeypatch):
+    monkeypatch.setitem(sys.modules, "libero", None)
+    assert {"libero_goal", "libero_object", "libero_spatial", "libero_10"} <= set(list_suites())
+    assert "bash scripts/install.sh libero" in suite_unavailable("libero_goal")
+    with pytest.raises(ConfigError) as err:
+        load_config(["profile=smoke", "env.suite=libero"])  # resolved to env.libero_suite
+    msg = str(err.value)
+    assert msg.startswith("env.suite=libero_goal: LIBERO is not installed")
+    assert "bash scripts/install.sh libero" in msg and "\n" not in msg
+    with pytest.raises(ConfigError, match=r"^env.libero_suite=libero_90: unknown LIBERO benchmark; valid: "):
+        load_config(["profile=smoke", "env.suite=libero", "env.libero_suite=libero_90"])
+
+
+def test_fixed_states_seed_gives_the_states_in_order():
+    assert episode_seeds(FIXED_STATES_SEED, 3, 5) == [0, 1, 2, 3, 4]
+    assert min(episode_seeds(0, 3, 50)) >= 50  # hashed seeds: sampled states, not the fixed ones (p ~ 1e-8)
+
+
+# --- with LIBERO ---------------------------------------------------------------------------------
+def test_tasks_are_libero_goals_tasks_with_its_language_and_horizon(suite):
+    from ppl_rl.envs.libero import ACTION_DIM, HORIZON, N_FIXED_STATES
+
+    assert len(suite.skill_names) == 10 and suite.action_dim == ACTION_DIM == 7
+    assert suite.fixed_initial_states == N_FIXED_STATES == 50
+    assert suite.skill("open_the_middle_drawer_of_the_cabinet").instruction == "open the middle drawer of the cabinet"
+    assert suite.skill(TASK).instruction == "turn on the stove"
+    assert {suite.skill(n).horizon for n in suite.skill_names} == {HORIZON}
+    assert suite.proprio_dims == tuple(range(8))
+    assert len(suite.pretrain_skills) + len(suite.lifelong_skills) == 10
+
+
+def test_seed_s_below_50_is_libero_fixed_state_s(env):
+    from libero.libero import benchmark
+
+    bench = benchmark.get_benchmark_dict()["libero_goal"]()
+    fixed = bench.get_task_init_states(env.task_index)
+    td = env.reset()
+    state = td[keys.STATE]
+    assert state.shape == (env.state_dim,) and env.state_dim == 8 + 7 * 4 + len(env._joints)
+    # The sim started from fixed state 0 (then settled 5 no-op steps): the objects stand where
+    # fixed state 0 puts them, within the settling's millimetres.
+    sim = env.libero.env.sim
+    probe = make_env(suite="libero_goal", skill=TASK, render=False, seed=0)
+    try:
+        probe.libero.set_init_state(fixed[0])
+        placed = np.concatenate([probe.libero.env.sim.data.body_xpos[b] for b in probe._body_ids])
+    finally:
+        probe.close()
+    settled = np.concatenate([sim.data.body_xpos[b] for b in env._body_ids])
+    assert np.abs(settled - placed).max() < 0.01
+    # Episode e after set_seed(0) is fixed state e; the same seed replays the same states.
+    env.set_seed(0)
+    a = [env.reset()[keys.STATE].clone() for _ in range(2)]
+    env.set_seed(0)
+    b = [env.reset()[keys.STATE].clone() for _ in range(2)]
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]) and not torch.equal(a[0], a[1])
+    # A seed >= 50 samples a state from LIBERO's own placement (seeded: the same twice).
+    env.set_seed(1234)
+    c = env.reset()[keys.STATE].clone()
+    env.set_seed(1234)
+    assert torch.equal(env.reset()[keys.STATE], c) and not torch.equal(c, a[0])
+
+
+def test_step_takes_the_7d_action_and_reports_libero_success(env):
+    env.set_seed(0)
+    td = env.reset()
+    assert td[keys.IMAGE].shape == (3, 32, 32) and td[keys.IMAGE].dtype == torch.uint8
+    assert not bool(td[keys.SUCCESS])
+    td["action"] = torch.zeros(7)
+    out = env.step(td)["next"]
+    assert out[keys.STATE].shape == (env.state_dim,) and not bool(out[keys.SUCCESS])
+    assert bool(out[keys.SUCCESS]) == bool(env.libero.check_success())
+    with pytest.raises(ValueError, match=r"shape=\(7,\)"):
+        env.step(td.set("action", torch.zeros(4)))
+
+
+def test_a_run_on_demos_of_another_action_layout_stops_at_start(tmp_path, libero):
+    # Demos of the tabletop's layout (4-D actions) under a LIBERO task's name, pointed at a LIBERO run.
+    from tensordict import TensorDict
+
+    from ppl_rl.data.storage import DemoWriter, skill_dir
+    from ppl_rl.preflight import check_demos
+
+    cfg = load_config(["profile=smoke", "text_encoder=tiny-clip", "env.suite=libero", f"data.root={tmp_path}",
+                       f"data.pretrain_skills=[{TASK}]", "data.lifelong_skills=[put_the_bowl_on_the_plate]",
+                       "policy.state=proprio", "method=sequential"])
+    assert cfg.env.suite == "libero_goal"  # stored resolved
+    with DemoWriter(skill_dir(tmp_path, "libero_goal", TASK), capacity=5 * cfg.data.pretrain_episodes) as w:
+        for _ in range(cfg.data.pretrain_episodes):
+            w.add_episode(TensorDict({keys.STATE: torch.zeros(5, 8), keys.ACTION: torch.zeros(5, 4)}, [5]),
+                          skill_id=0)
+        w.finalize({"skill": TASK})
+    with pytest.raises(ConfigError, match=r"holds actions \[4\] per step, the libero_goal env takes \[7\]"):
+        check_demos(cfg)
+
+
+# --- LIBERO's files and the env agree ------------------------------------------------------------
+def _write_libero_file(path, task_index: int, steps: int, size: int) -> list[np.ndarray]:
+    """A demo file in the layout of LIBERO's ``scripts/create_dataset.py``, made by stepping
+    LIBERO's own env: ``states[j]`` the state before action ``j``, the obs keys the observation
+    after it (LIBERO's order), images as robosuite renders them. Returns the states after each step."""
+    import h5py
+    import robosuite.utils.transform_utils as T
+    from libero.libero import benchmark
+    from libero.libero.envs import OffScreenRenderEnv
+
+    bench = benchmark.get_benchmark_dict()["libero_goal"]()
+    env = OffScreenRenderEnv(bddl_file_name=bench.get_task_bddl_file_path(task_index), camera_heights=size,
+                             camera_widths=size)
+    env.seed(0)
+    env.reset()
+    env.set_init_state(bench.get_task_init_states(task_index)[0])
+    rng = np.random.default_rng(0)
+    keys_ = ("ee_pos", "ee_ori", "ee_states", "gripper_states", "joint_states", "agentview_rgb", "eye_in_hand_rgb")
+    rec, states, actions, after = {k: [] for k in keys_}, [], [], []
+    for _ in range(steps):
+        states.append(env.get_sim_state())
+        action = np.concatenate([rng.uniform(-0.5, 0.5, 6), [rng.choice([-1.0, 1.0])]])
+        obs, _, _, _ = env.step(action)
+        actions.append(action)
+        after.append(env.get_sim_state())
+        ee = np.hstack([obs["robot0_eef_pos"], T.quat2axisangle(obs["robot0_eef_quat"].copy())])
+        for k, v in {"ee_pos": ee[:3], "ee_ori": ee[3:], "ee_states": ee, "gripper_states": obs["robot0_gripper_qpos"],
+                     "joint_states": obs["robot0_joint_pos"], "agentview_rgb": obs["agentview_image"],
+                     "eye_in_hand_rgb": obs["robot0_eye_in_hand_image"]}.items():
+            rec[k].append(v)
+    env.close()
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_name"] = "Libero_Kitchen_Tabletop_Manipulation"
+        data.attrs["problem_info"] = json.dumps({"language_instruction": bench.get_task(task_index).language})
+        data.attrs["macros_image_convention"] = "opengl"
+        data.attrs["bddl_file_name"] = bench.get_task_bddl_file_path(task_index)
+        data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Kitchen_Tabletop_Manipulation",
+                                             "problem_name": "libero_kitchen_tabletop_manipulation",
+                                             "env_kwargs": {}})
+        data.attrs["num_demos"] = 1
+        data.attrs["total"] = steps
+        demo = data.create_group("demo_0")
+        obs = demo.create_group("obs")
+        for k, v in rec.items():
+            obs.create_dataset(k, data=np.stack(v))
+        demo.create_dataset("actions", data=np.stack(actions))
+        demo.create_dataset("states", data=np.stack(states))
+        rewards = np.zeros(steps, np.uint8)
+        rewards[-1] = 1
+        demo.create_dataset("rewards", data=rewards)
+        demo.create_dataset("dones", data=rewards.copy())
+        demo.attrs["num_samples"] = steps
+        demo.attrs["init_state"] = states[0]
+    return after
+
+
+def test_a_libero_file_imported_gives_the_env_features_step_for_step(tmp_path, libero, suite):
+    from ppl_rl.data.hdf5 import import_hdf5
+    from ppl_rl.data.storage import open_demo_folder
+
+    size, steps = 32, 6
+    task = suite.skill(TASK)
+    after = _write_libero_file(tmp_path / "demo.hdf5", task.index, steps, size)  # skills in LIBERO's order
+    import_hdf5(tmp_path / "demo.hdf5", tmp_path / "demos", "libero_goal", TASK,
+                state_keys=["ee_pos", "ee_ori", "gripper_states"], image_key="agentview_rgb", progress=False)
+    data, meta = open_demo_folder(tmp_path / "demos" / "libero_goal" / TASK)
+    assert meta["instruction"] == task.instruction
+    env = make_env(suite="libero_goal", skill=TASK, render=True, image_size=size, seed=0)
+    try:
+        env.reset()
+        for j in range(steps):
+            # LIBERO's obs j is the observation after action j: the state states[j + 1] holds.
+            env.load_sim_state(after[j])
+            state = env.state()
+            image = env._render_image()
+            np.testing.assert_allclose(data[keys.STATE][j].numpy(), state[:8], atol=1e-6)
+            assert torch.equal(data[keys.IMAGE][j], image), f"step {j}: the env's image differs from the file's"
+    finally:
+        env.close()
