@@ -132,10 +132,13 @@ class SkillEnv(EnvBase):
 
     #: Set by a subclass: the camera drawn (a name in :attr:`render_model`).
     camera: str = "agentview"
-    #: Set by a subclass whose datasets store frames upside down (OpenGL's row order, LIBERO's
-    #: ``macros_image_convention == "opengl"``): its frames are flipped the same way, so that the
-    #: env and the suite's files give a policy the same images.
-    flip_image: bool = False
+    #: Set by a subclass whose simulator renders the agent-view frame itself, during its step (LIBERO:
+    #: robosuite's camera observation, what LIBERO's files hold): :meth:`current_frame` returns it,
+    #: and no renderer of the env's own draws it.
+    own_frames: bool = False
+    #: Set by a subclass whose scenes need other visualisation flags than MuJoCo's defaults (e.g.
+    #: robosuite's: collision geoms hidden); ``None``: the defaults.
+    scene_option: mujoco.MjvOption | None = None
 
     def __init__(self, skill: SkillSpec, state_dim: int, image_size: int, lighting: str, render: bool,
                  device: str | torch.device, suite_name: str, action_dim: int = ACTION_DIM) -> None:
@@ -159,7 +162,7 @@ class SkillEnv(EnvBase):
     def _start(self, seed: int | None) -> None:
         """Finishes construction once the simulator exists: renderer, specs, seed."""
         # One renderer per env, reused for every frame (creating one costs a GL context).
-        if self.render_images:
+        if self.render_images and not self.own_frames:
             self._renderer = mujoco.Renderer(self.render_model, self.image_size, self.image_size)
         for name, spec in skill_specs(self.state_dim, self.image_size, self.render_images,
                                       self.skill.instruction, self.device, self.action_dim).items():
@@ -244,12 +247,18 @@ class SkillEnv(EnvBase):
     # --- rendering -----------------------------------------------------------------------------
     def render_into(self, out: np.ndarray) -> None:
         """Renders the agent-view frame into ``out`` (uint8 ``[H, W, 3]``)."""
+        if self.own_frames:
+            out[:] = self.current_frame()
+            return
         if not self.lighting.is_static or self.step_count == 0:
             self.set_lights(self.lighting(self.step_count))
-        self._renderer.update_scene(self.render_data, camera=self.camera)
+        self._renderer.update_scene(self.render_data, camera=self.camera, scene_option=self.scene_option)
         self._renderer.render(out=out)
-        if self.flip_image:
-            out[:] = out[::-1].copy()
+
+    def current_frame(self) -> np.ndarray:
+        """The frame the simulator rendered at the current step (uint8 ``[H, W, 3]``), for a
+        subclass with :attr:`own_frames`."""
+        raise NotImplementedError(f"{type(self).__name__} renders with its own renderer (own_frames is False)")
 
     def _render_image(self) -> torch.Tensor:
         self.render_into(self._frame)
@@ -267,10 +276,10 @@ class SkillEnv(EnvBase):
         if size is None or (size == self.image_size and self._renderer is not None):
             if self._renderer is None:
                 self._renderer = mujoco.Renderer(self.render_model, self.image_size, self.image_size)
-            self._renderer.update_scene(self.render_data, camera=self.camera)
+            self._renderer.update_scene(self.render_data, camera=self.camera, scene_option=self.scene_option)
             return self._renderer.render().copy()
         with mujoco.Renderer(self.render_model, size, size) as r:
-            r.update_scene(self.render_data, camera=self.camera)
+            r.update_scene(self.render_data, camera=self.camera, scene_option=self.scene_option)
             return r.render().copy()
 
     def _close_sim(self) -> None:

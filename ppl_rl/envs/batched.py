@@ -84,7 +84,7 @@ class SkillBatchEnv(EnvBase):
         self.image_size = first.image_size
         self._renderer = None
         self._lights: np.ndarray | None = None
-        if self.render_images:
+        if self.render_images and not first.own_frames:
             self._renderer = mujoco.Renderer(first.render_model, self.image_size, self.image_size)
         self.state_dim = first.state_dim
         self.action_dim = first.action_dim
@@ -123,15 +123,15 @@ class SkillBatchEnv(EnvBase):
     def _refresh(self, i: int) -> None:
         env = self.envs[i]
         self._states[i] = env.state()
-        if self._renderer is not None:
+        if self.render_images and env.own_frames:  # the element's simulator rendered it in its step
+            self._frames[i] = env.current_frame()
+        elif self._renderer is not None:
             lights = env.lighting(env.step_count)
             if self._lights is None or not np.array_equal(lights, self._lights):
                 self.envs[0].set_lights(lights)  # the shared renderer draws with model 0's lights
                 self._lights = np.array(lights, copy=True)
-            self._renderer.update_scene(env.render_data, camera=env.camera)
+            self._renderer.update_scene(env.render_data, camera=env.camera, scene_option=env.scene_option)
             self._renderer.render(out=self._frames[i])
-            if env.flip_image:
-                self._frames[i] = self._frames[i][::-1].copy()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         for i in np.flatnonzero(self._mask(tensordict, "_reset")):

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from ppl_rl.envs.base import SkillEnv
+from ppl_rl.envs.lighting import LIGHT_PRESETS
 from ppl_rl.envs.skills import SkillSpec
 from ppl_rl.envs.suites import SuiteEntry, register_suite
 
@@ -81,6 +82,9 @@ SETTLE_STEPS = 5
 #: Default split of each suite: the first tasks in LIBERO's order pre-train, the rest are learned
 #: one after the other. Provisional until the scripted experts say which tasks can be collected.
 _N_PRETRAIN = {"libero_goal": 6, "libero_object": 6, "libero_spatial": 6, "libero_10": 6}
+
+
+_WARM = LIGHT_PRESETS["warm"].as_array()
 
 
 def libero_missing() -> str | None:
@@ -162,9 +166,10 @@ class LiberoEnv(SkillEnv):
           The first 8 are the proprioception (``policy.state=proprio``), as LIBERO's datasets store
           it; the rest is what LIBERO's ``object-state`` holds, without its object-to-gripper
           offsets (the same information), plus the articulations it leaves out.
-        ``keys.IMAGE``: uint8 ``[3, H, W]`` from LIBERO's ``agentview`` camera (only if ``render``;
-          rendered by :class:`mujoco.Renderer` on LIBERO's model), upside down as LIBERO's own
-          observations and datasets hold them (:attr:`flip_image`; robosuite's OpenGL convention).
+        ``keys.IMAGE``: uint8 ``[3, H, W]``: LIBERO's ``agentview_image`` observation (only if
+          ``render``), rendered by robosuite within its step exactly as LIBERO's env and datasets
+          (``agentview_rgb``) hold it: upside down (OpenGL's row order, the files'
+          ``macros_image_convention == "opengl"``), visual meshes only.
 
     Action: float32 ``[7]`` in ``[-1, 1]`` (:data:`ACTION_DIM`). Reward is 1 on success, else 0; an
     episode terminates on success and is truncated at the horizon.
@@ -205,9 +210,11 @@ class LiberoEnv(SkillEnv):
         from libero.libero.envs.env_wrapper import ControlEnv
 
         with contextlib.redirect_stdout(io.StringIO()):
+            # With images, robosuite renders the one camera in its step, as LIBERO's env and files do.
             self.libero = ControlEnv(
                 bddl_file_name=bench.get_task_bddl_file_path(self.task_index),
-                has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
+                has_renderer=False, has_offscreen_renderer=bool(render), use_camera_obs=bool(render),
+                camera_names=[camera], camera_heights=image_size, camera_widths=image_size,
                 horizon=10 * HORIZON, ignore_done=True, hard_reset=False,
             )
         self.fixed_states = np.asarray(bench.get_task_init_states(self.task_index))
@@ -221,11 +228,17 @@ class LiberoEnv(SkillEnv):
         self.camera = camera
         state_dim = PROPRIO_DIM + 7 * len(self._objects) + len(self._joints)
         super().__init__(skill, state_dim, image_size, lighting, render, device, suite_name, action_dim=ACTION_DIM)
+        # For figures (render_frame): robosuite's renderer draws the visual meshes only (its MjvOption
+        # hides geom group 0, the collision meshes).
+        self.scene_option = mujoco.MjvOption()
+        self.scene_option.geomgroup[0] = 0
         self._light_ids = np.arange(model.nlight)
+        self._native = (model.light_diffuse.copy(), model.vis.headlight.ambient.copy(),
+                        model.vis.headlight.diffuse.copy())
         self._obs: dict = {}
         self._start(seed)
 
-    flip_image = True
+    own_frames = True
     #: The number of fixed initial states (LIBERO's evaluation states); evaluation episode ``e``
     #: starts from fixed state ``e`` (:func:`~ppl_rl.evaluation.evaluate`).
     fixed_initial_states = N_FIXED_STATES
@@ -236,6 +249,8 @@ class LiberoEnv(SkillEnv):
 
     def _begin_sim(self) -> bool:
         env = self.libero
+        if self.render_images:  # robosuite renders in its step: the lights of step 0 go first
+            self.set_lights(self.lighting(0))
         with contextlib.redirect_stdout(io.StringIO()):
             self._obs = env.reset()  # a sampled state (LIBERO's placement initialiser, seeded)
             s = self.seed_value + max(self.episode_index, 0)
@@ -248,8 +263,14 @@ class LiberoEnv(SkillEnv):
         return bool(env.check_success())
 
     def _advance_sim(self, action: np.ndarray) -> bool:
+        if self.render_images and not self.lighting.is_static:
+            self.set_lights(self.lighting(self.step_count + 1))
         self._obs, _, _, _ = self.libero.step(np.asarray(action, dtype=np.float64))
         return bool(self.libero.check_success())
+
+    def current_frame(self) -> np.ndarray:
+        """The ``agentview_image`` robosuite rendered at the current step (uint8 ``[H, W, 3]``)."""
+        return self._obs[f"{self.camera}_image"]
 
     def load_sim_state(self, flat_state: np.ndarray) -> None:
         """Puts the simulator in a flattened MuJoCo state (a ``states`` row of LIBERO's files) and
@@ -273,13 +294,18 @@ class LiberoEnv(SkillEnv):
         return np.concatenate(parts).astype(np.float32)
 
     def set_lights(self, colours: np.ndarray) -> None:
-        """Sets light colours from a ``[4, 3]`` array (key, fill, ambient, head)."""
+        """Recolours LIBERO's own lights by ``colours`` (``[4, 3]``: key, fill, ambient, head)
+        relative to the ``warm`` preset: ``warm`` (L1, the default) is LIBERO's lighting exactly,
+        ``cold`` and ``dark`` scale each light as those presets scale the tabletop's (the first light
+        by the key's ratio, the others by the fill's, the headlight by the ambient's and head's)."""
         m = self.render_model
+        ratio = np.asarray(colours, dtype=np.float64) / _WARM
+        light, ambient, head = self._native
         if len(self._light_ids):
-            m.light_diffuse[self._light_ids[0]] = colours[0]
-            m.light_diffuse[self._light_ids[1:]] = colours[1]
-        m.vis.headlight.ambient[:] = colours[2]
-        m.vis.headlight.diffuse[:] = colours[3]
+            m.light_diffuse[self._light_ids[0]] = light[0] * ratio[0]
+            m.light_diffuse[self._light_ids[1:]] = light[1:] * ratio[1]
+        m.vis.headlight.ambient[:] = ambient * ratio[2]
+        m.vis.headlight.diffuse[:] = head * ratio[3]
 
     @property
     def render_model(self) -> mujoco.MjModel:
@@ -299,8 +325,18 @@ def _no_expert(env, seed: int = 0, noise: float = 0.1):
         f"(recipes/import_hdf5.py, README) instead of collecting demonstrations")
 
 
+def _batch_env(skill: SkillSpec, n_envs: int, *, render: bool = True, seed: int | None = None,
+               device: str | torch.device = "cpu", **env_kwargs):
+    """The batched env: elements that render their own frames (robosuite's camera observation)."""
+    from ppl_rl.envs.batched import SkillBatchEnv
+
+    element = partial(LiberoEnv, skill, render=render, seed=None, device="cpu", **env_kwargs)
+    return SkillBatchEnv(element, n_envs, render=render, seed=seed, device=device)
+
+
 def _entry(name: str) -> SuiteEntry:
     return SuiteEntry(name, partial(libero_skills, name), make_env=LiberoEnv, make_expert=_no_expert,
+                      make_batch_env=_batch_env,
                       proprio_dims=tuple(range(PROPRIO_DIM)), missing=libero_missing, action_dim=ACTION_DIM,
                       fixed_initial_states=N_FIXED_STATES)
 

@@ -80,17 +80,17 @@ def test_seed_s_below_50_is_libero_fixed_state_s(env):
     td = env.reset()
     state = td[keys.STATE]
     assert state.shape == (env.state_dim,) and env.state_dim == 8 + 7 * 4 + len(env._joints)
-    # The sim started from fixed state 0 (then settled 5 no-op steps): the objects stand where
-    # fixed state 0 puts them, within the settling's millimetres.
+    # The sim started from fixed state 0, then settled 5 no-op steps: the objects stand where
+    # fixed state 0 puts them on the table (LIBERO's states hold them a few cm above it, and they drop).
     sim = env.libero.env.sim
     probe = make_env(suite="libero_goal", skill=TASK, render=False, seed=0)
     try:
         probe.libero.set_init_state(fixed[0])
-        placed = np.concatenate([probe.libero.env.sim.data.body_xpos[b] for b in probe._body_ids])
+        placed = np.stack([probe.libero.env.sim.data.body_xpos[b] for b in probe._body_ids])
     finally:
         probe.close()
-    settled = np.concatenate([sim.data.body_xpos[b] for b in env._body_ids])
-    assert np.abs(settled - placed).max() < 0.01
+    settled = np.stack([sim.data.body_xpos[b] for b in env._body_ids])
+    assert np.abs(settled[:, :2] - placed[:, :2]).max() < 0.005
     # Episode e after set_seed(0) is fixed state e; the same seed replays the same states.
     env.set_seed(0)
     a = [env.reset()[keys.STATE].clone() for _ in range(2)]
@@ -140,8 +140,9 @@ def test_a_run_on_demos_of_another_action_layout_stops_at_start(tmp_path, libero
 # --- LIBERO's files and the env agree ------------------------------------------------------------
 def _write_libero_file(path, task_index: int, steps: int, size: int) -> list[np.ndarray]:
     """A demo file in the layout of LIBERO's ``scripts/create_dataset.py``, made by stepping
-    LIBERO's own env: ``states[j]`` the state before action ``j``, the obs keys the observation
-    after it (LIBERO's order), images as robosuite renders them. Returns the states after each step."""
+    LIBERO's own env from fixed state 0 as LIBERO's evaluation starts an episode: ``states[j]`` the
+    state before action ``j``, the obs keys the observation after it (LIBERO's order), images as
+    robosuite renders them."""
     import h5py
     import robosuite.utils.transform_utils as T
     from libero.libero import benchmark
@@ -153,6 +154,8 @@ def _write_libero_file(path, task_index: int, steps: int, size: int) -> list[np.
     env.seed(0)
     env.reset()
     env.set_init_state(bench.get_task_init_states(task_index)[0])
+    for _ in range(5):  # LIBERO's evaluation start (and LiberoEnv's reset): 5 no-op steps
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
     rng = np.random.default_rng(0)
     keys_ = ("ee_pos", "ee_ori", "ee_states", "gripper_states", "joint_states", "agentview_rgb", "eye_in_hand_rgb")
     rec, states, actions, after = {k: [] for k in keys_}, [], [], []
@@ -195,25 +198,38 @@ def _write_libero_file(path, task_index: int, steps: int, size: int) -> list[np.
 
 
 def test_a_libero_file_imported_gives_the_env_features_step_for_step(tmp_path, libero, suite):
+    import h5py
+
     from ppl_rl.data.hdf5 import import_hdf5
     from ppl_rl.data.storage import open_demo_folder
 
     size, steps = 32, 6
     task = suite.skill(TASK)
-    after = _write_libero_file(tmp_path / "demo.hdf5", task.index, steps, size)  # skills in LIBERO's order
+    _write_libero_file(tmp_path / "demo.hdf5", task.index, steps, size)  # skills in LIBERO's order
     import_hdf5(tmp_path / "demo.hdf5", tmp_path / "demos", "libero_goal", TASK,
                 state_keys=["ee_pos", "ee_ori", "gripper_states"], image_key="agentview_rgb", progress=False)
     data, meta = open_demo_folder(tmp_path / "demos" / "libero_goal" / TASK)
     assert meta["instruction"] == task.instruction
+    with h5py.File(tmp_path / "demo.hdf5", "r") as f:
+        states, actions = f["data/demo_0/states"][()], f["data/demo_0/actions"][()]
     env = make_env(suite="libero_goal", skill=TASK, render=True, image_size=size, seed=0)
     try:
-        env.reset()
+        env.set_seed(0)
+        env.reset()  # fixed state 0, as the file's episode started
+        assert np.abs(env.libero.get_sim_state() - states[0]).max() < 1e-9
+        # The file's actions through the env: the same features, step for step (LIBERO's obs j is
+        # the observation after action j).
         for j in range(steps):
-            # LIBERO's obs j is the observation after action j: the state states[j + 1] holds.
-            env.load_sim_state(after[j])
-            state = env.state()
-            image = env._render_image()
-            np.testing.assert_allclose(data[keys.STATE][j].numpy(), state[:8], atol=1e-6)
-            assert torch.equal(data[keys.IMAGE][j], image), f"step {j}: the env's image differs from the file's"
+            env.advance(actions[j].astype(np.float32))
+            np.testing.assert_allclose(data[keys.STATE][j].numpy(), env.state()[:8], atol=1e-6, err_msg=f"step {j}")
+            ours, theirs = env._render_image().int(), data[keys.IMAGE][j].int()
+            diff = (ours - theirs).abs()
+            assert torch.equal(ours, theirs), f"step {j}: {int((diff > 0).sum())} of {diff.numel()} differ, max {int(diff.max())}"
+        # Replaying the file's states (as LIBERO's dataset script does) puts the robot where the
+        # obs say within a physics substep: robosuite computes an obs before the last substep's
+        # integration (mj_step's positions are those of its start), a state after it.
+        for j in range(steps - 1):
+            env.load_sim_state(states[j + 1])
+            assert np.abs(data[keys.STATE][j].numpy()[:3] - env.state()[:3]).max() < 0.005
     finally:
         env.close()
