@@ -24,7 +24,7 @@ Example:
     >>> from ppl_rl.envs import make_env  # doctest: +SKIP
     >>> env = make_env(suite="libero_goal", skill="turn_on_the_stove", render=False, seed=0)  # doctest: +SKIP
     >>> env.rollout(3)["next", "observation", "state"].shape  # doctest: +SKIP
-    torch.Size([3, 43])
+    torch.Size([3, 40])
 """
 
 from __future__ import annotations
@@ -320,9 +320,12 @@ class LiberoEnv(SkillEnv):
 
 
 def _no_expert(env, seed: int = 0, noise: float = 0.1):
+    # Measured: with the gripper pointing down (orientation held), the Panda's grip site stops at
+    # z = 1.095 m above the middle drawer's handle (1.015 m), out of reach; a finger pushed
+    # across the stove knob's fin does not turn it. Experts need orientation control first.
     raise NotImplementedError(
-        f"no scripted expert for LIBERO's {env.skill.name!r} yet; train on LIBERO's own datasets "
-        f"(recipes/import_hdf5.py, README) instead of collecting demonstrations")
+        f"no scripted expert for LIBERO's {env.skill.name!r} (none of LIBERO's tasks has one yet); "
+        f"train on LIBERO's own datasets (recipes/import_hdf5.py, see README) instead of collecting demos")
 
 
 def _batch_env(skill: SkillSpec, n_envs: int, *, render: bool = True, seed: int | None = None,
