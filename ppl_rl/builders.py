@@ -58,7 +58,8 @@ def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_f
 
     use_image = cfg.policy.use_image
     env = make_env(suite=cfg.env.suite, skill=skill, image_size=cfg.env.image_size,
-                   lighting=lighting or cfg.env.lighting, render=render or with_flow or use_image, n_envs=n_envs)
+                   lighting=lighting or cfg.env.lighting, render=render or with_flow or use_image, n_envs=n_envs,
+                   max_episode_steps=cfg.env.max_episode_steps)
     transforms = [InitTracker()]
     if with_flow:
         transforms.append(OpticalFlowTransform(backend=cfg.data.flow_backend))

@@ -82,6 +82,8 @@ class EnvConfig:
     #: The LIBERO benchmark ``env.suite=libero`` names: ``libero_goal`` (the paper's),
     #: ``libero_object``, ``libero_spatial`` or ``libero_10``.
     libero_suite: str = "libero_goal"
+    #: Cap on every skill's horizon (evaluation episodes end there); ``None``: the suite's own.
+    max_episode_steps: int | None = None
 
 
 def resolve_suite(e: Any, prefix: str = "env.") -> str:
@@ -288,6 +290,18 @@ class Config:
 #: pre-training steps (about 40 passes over each pre-training skill's windows) and 2000 steps per
 #: new skill, FWT checkpoints at half and end of each stage, 50 evaluation episodes per entry.
 #: ``full`` and ``gpu`` keep the same recipe with longer budgets and FWT checkpoints every quarter.
+#: The ``smoke`` profile's two pre-training and two lifelong skills per suite (the tabletop's are
+#: in :data:`PROFILE_OVERRIDES`); a suite not listed keeps its own split.
+SMOKE_SKILLS: dict[str, tuple[list[str], list[str]]] = {
+    "metaworld": (["reach-v3", "push-v3"], ["button-press-topdown-v3", "door-open-v3"]),
+    "libero_goal": (["open_the_middle_drawer_of_the_cabinet", "turn_on_the_stove"],
+                    ["put_the_bowl_on_the_plate", "push_the_plate_to_the_front_of_the_stove"]),
+}
+#: The ``smoke`` profile's episode cap per suite (LIBERO's 600-step horizon, cut for a smoke run).
+SMOKE_MAX_EPISODE_STEPS: dict[str, int] = {"libero_goal": 30}
+#: Suites whose smoke runs normalise the state by the demos' range (LIBERO gives no state ranges).
+SMOKE_DATA_BOUNDS = ("libero_goal",)
+
 PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
     "smoke": {
         "env": {"image_size": 32},
@@ -378,6 +392,8 @@ def check_env_config(e: Any, prefix: str = "env.") -> None:
         raise config_error(f"{prefix}suite", e.suite, missing)
     # 8: the smallest image the tabletop renderer and the flow backends accept.
     check_int(f"{prefix}image_size", e.image_size, 8)
+    if getattr(e, "max_episode_steps", None) is not None:
+        check_int(f"{prefix}max_episode_steps", e.max_episode_steps, 1)
     check_choice(f"{prefix}lighting", e.lighting, valid_lighting())
 
 
@@ -521,6 +537,9 @@ def check_policy_config(p: PolicyConfig, suite: Any, suite_name: str) -> None:
     check_policy_settings(p, prefix="policy.")
     check_choice("policy.state_bounds", p.state_bounds, ("data_or_env", "data", "env"),
                  what="state normalisation range")
+    if p.state_bounds != "data" and suite.state_bounds is None:
+        raise config_error("policy.state_bounds", p.state_bounds,
+                           f"suite {suite_name!r} gives no state ranges; normalise by the demos' (policy.state_bounds=data)")
     check_float("policy.ema_decay", p.ema_decay, 0.0, 1.0, hi_open=True)
     check_choice("policy.state", p.state, POLICY_STATES, what="policy state")
     if p.state == "proprio" and suite.proprio_dims is None:
@@ -631,6 +650,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "policy.state_encoder": "flat",
     "baseline.lora_targets": "attention",
     "env.libero_suite": "libero_goal",  # read only with env.suite=libero, resolved at load
+    "env.max_episode_steps": None,
 }
 
 
@@ -765,8 +785,22 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
     profile = OmegaConf.select(cli, "profile", default=None) or extra.get("profile", "default")
     check_choice("profile", profile, PROFILES)
     base = OmegaConf.structured(Config)
+    profile_settings = PROFILE_OVERRIDES[profile]
+    if profile == "smoke":  # the smoke skills of the run's suite (the tabletop's otherwise)
+        try:
+            given = OmegaConf.merge(base, extra, cli).env
+            suite = resolve_suite(given)
+        except Exception:  # a bad setting: the merge below or validation names it
+            suite = "tabletop"
+        if suite != "tabletop":
+            pre, life = SMOKE_SKILLS.get(suite, ([], []))
+            profile_settings = OmegaConf.merge(profile_settings, {
+                "data": {"pretrain_skills": pre, "lifelong_skills": life},
+                "env": {"max_episode_steps": SMOKE_MAX_EPISODE_STEPS.get(suite)}})
+            if suite in SMOKE_DATA_BOUNDS:
+                profile_settings = OmegaConf.merge(profile_settings, {"policy": {"state_bounds": "data"}})
     try:
-        cfg = OmegaConf.merge(base, PROFILE_OVERRIDES[profile], {"profile": profile}, extra, cli)
+        cfg = OmegaConf.merge(base, profile_settings, {"profile": profile}, extra, cli)
     except Exception as err:  # omegaconf raises ConfigKeyError / ValidationError subclasses
         raise _merge_error(err, overrides) from err
     cfg.env.suite = resolve_suite(cfg.env)

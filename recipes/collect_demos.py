@@ -74,6 +74,14 @@ def validate(cfg: CollectConfig, skills: str | list[str]) -> None:
         names = resolve_skills(get_suite(cfg.suite), skills)
     except ValueError as err:  # its message lists the valid names
         raise config_error("skills", skills, err.args[0]) from None
+    from ppl_rl.envs import suite_entry
+
+    entry = suite_entry(cfg.suite)
+    if entry.has_expert is not None:
+        missing = [n for n in names if not entry.has_expert(n)]
+        if missing:
+            raise config_error("skills", skills, f"{cfg.suite} has no scripted expert for {missing}; "
+                                                 f"import demonstrations instead (recipes/import_hdf5.py)")
     check_folder("out", cfg.out)
     for name in names:
         try:

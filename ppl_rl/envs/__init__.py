@@ -12,6 +12,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 # Headless rendering: the GL backend must be chosen before mujoco is first imported.
@@ -39,6 +40,7 @@ def make_env(
     seed: int | None = None,
     device: str | torch.device = "cpu",
     n_envs: int | None = None,
+    max_episode_steps: int | None = None,
 ) -> SkillEnv | SkillBatchEnv:
     """Builds the TorchRL env of one skill of a suite, with the suite's registry entry.
 
@@ -54,6 +56,8 @@ def make_env(
         n_envs: ``None`` (default) for one episode at a time; an int for the suite's batched env
             (a :class:`SkillBatchEnv`) of that many simulators (batch size ``[n_envs]``; element
             ``i`` seeded with ``seed + i``).
+        max_episode_steps: cap on the skill's horizon (``env.max_episode_steps``). Default
+            ``None``: the skill's own.
 
     Returns:
         The suite's :class:`SkillEnv` (``TabletopEnv``, ``MetaWorldEnv``...) with batch size
@@ -68,6 +72,8 @@ def make_env(
     if lighting not in LIGHT_SCHEDULES:
         raise ValueError(f"Unknown lighting {lighting!r}; valid values are {valid_lighting()}.")
     spec = get_suite(suite).skill(skill)
+    if max_episode_steps is not None and max_episode_steps < spec.horizon:
+        spec = dataclasses.replace(spec, horizon=int(max_episode_steps))
     entry = suite_entry(suite)
     if n_envs is not None:
         return entry.build_batch_env(spec, n_envs, render=render, seed=seed, device=device, image_size=image_size,

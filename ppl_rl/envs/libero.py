@@ -339,7 +339,7 @@ def _batch_env(skill: SkillSpec, n_envs: int, *, render: bool = True, seed: int 
 
 def _entry(name: str) -> SuiteEntry:
     return SuiteEntry(name, partial(libero_skills, name), make_env=LiberoEnv, make_expert=_no_expert,
-                      make_batch_env=_batch_env,
+                      make_batch_env=_batch_env, has_expert=lambda skill: False,
                       proprio_dims=tuple(range(PROPRIO_DIM)), missing=libero_missing, action_dim=ACTION_DIM,
                       fixed_initial_states=N_FIXED_STATES)
 

@@ -93,6 +93,8 @@ class SuiteEntry:
         missing: ``() -> why the suite cannot run here (one line, naming the install) or None``;
             ``None``: the suite needs no optional install.
         action_dim: width of the suite's action. Default 4 (``(dx, dy, dz, gripper)``).
+        has_expert: ``skill name -> whether make_expert can build its expert`` (demonstration
+            collection checks it before any work); ``None``: every skill has one.
         fixed_initial_states: ``n > 0``: every skill has ``n`` fixed initial states, env seeds
             ``0 .. n-1``, and its evaluation episodes start from them in order (LIBERO's protocol;
             test episodes and demonstrations keep seeded sampled states). Default 0: none.
@@ -108,6 +110,7 @@ class SuiteEntry:
     missing: Callable[[], str | None] | None = None
     action_dim: int = 4
     fixed_initial_states: int = 0
+    has_expert: Callable[[str], bool] | None = None
 
     def build_batch_env(self, skill: SkillSpec, n_envs: int, *, render: bool = True, seed: int | None = None,
                         device: str | torch.device = "cpu", **env_kwargs: Any):

@@ -7,8 +7,10 @@ config-validation tests run everywhere; where LIBERO is installed they hide it f
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -135,10 +137,28 @@ def test_a_run_on_demos_of_another_action_layout_stops_at_start(tmp_path, libero
         w.finalize({"skill": TASK})
     with pytest.raises(ConfigError, match=r"holds actions \[4\] per step, the libero_goal env takes \[7\]"):
         check_demos(cfg)
+    with pytest.raises(ConfigError, match=r"^policy.state_bounds=data_or_env: suite 'libero_goal' gives no state ranges"):
+        load_config(["profile=smoke", "env.suite=libero", "policy.state_bounds=data_or_env"])
+
+
+def test_collecting_demos_on_libero_is_refused_in_one_line(tmp_path, libero, capsys, monkeypatch):
+    from ppl_rl.cli import run_cli
+
+    recipes = Path(__file__).resolve().parents[2] / "recipes"
+    monkeypatch.syspath_prepend(str(recipes))
+    spec = importlib.util.spec_from_file_location("collect_demos_recipe", recipes / "collect_demos.py")
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)
+    spec.loader.exec_module(module)
+    with pytest.raises(SystemExit) as exit_:
+        run_cli(module.main, ["suite=libero_goal", f"skills=[{TASK}]", "episodes=2", f"out={tmp_path}"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and "has no scripted expert" in err
+    assert not any(tmp_path.iterdir())
 
 
 # --- LIBERO's files and the env agree ------------------------------------------------------------
-def _write_libero_file(path, task_index: int, steps: int, size: int) -> list[np.ndarray]:
+def _write_libero_file(path, task_index: int, steps: int, size: int, n_demos: int = 1) -> None:
     """A demo file in the layout of LIBERO's ``scripts/create_dataset.py``, made by stepping
     LIBERO's own env from fixed state 0 as LIBERO's evaluation starts an episode: ``states[j]`` the
     state before action ``j``, the obs keys the observation after it (LIBERO's order), images as
@@ -151,25 +171,27 @@ def _write_libero_file(path, task_index: int, steps: int, size: int) -> list[np.
     bench = benchmark.get_benchmark_dict()["libero_goal"]()
     env = OffScreenRenderEnv(bddl_file_name=bench.get_task_bddl_file_path(task_index), camera_heights=size,
                              camera_widths=size)
-    env.seed(0)
-    env.reset()
-    env.set_init_state(bench.get_task_init_states(task_index)[0])
-    for _ in range(5):  # LIBERO's evaluation start (and LiberoEnv's reset): 5 no-op steps
-        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
     rng = np.random.default_rng(0)
     keys_ = ("ee_pos", "ee_ori", "ee_states", "gripper_states", "joint_states", "agentview_rgb", "eye_in_hand_rgb")
-    rec, states, actions, after = {k: [] for k in keys_}, [], [], []
-    for _ in range(steps):
-        states.append(env.get_sim_state())
-        action = np.concatenate([rng.uniform(-0.5, 0.5, 6), [rng.choice([-1.0, 1.0])]])
-        obs, _, _, _ = env.step(action)
-        actions.append(action)
-        after.append(env.get_sim_state())
-        ee = np.hstack([obs["robot0_eef_pos"], T.quat2axisangle(obs["robot0_eef_quat"].copy())])
-        for k, v in {"ee_pos": ee[:3], "ee_ori": ee[3:], "ee_states": ee, "gripper_states": obs["robot0_gripper_qpos"],
-                     "joint_states": obs["robot0_joint_pos"], "agentview_rgb": obs["agentview_image"],
-                     "eye_in_hand_rgb": obs["robot0_eye_in_hand_image"]}.items():
-            rec[k].append(v)
+    demos = []
+    for d in range(n_demos):
+        env.seed(0)
+        env.reset()
+        env.set_init_state(bench.get_task_init_states(task_index)[d])
+        for _ in range(5):  # LIBERO's evaluation start (and LiberoEnv's reset): 5 no-op steps
+            env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        rec, states, actions = {k: [] for k in keys_}, [], []
+        for _ in range(steps):
+            states.append(env.get_sim_state())
+            action = np.concatenate([rng.uniform(-0.5, 0.5, 6), [rng.choice([-1.0, 1.0])]])
+            obs, _, _, _ = env.step(action)
+            actions.append(action)
+            ee = np.hstack([obs["robot0_eef_pos"], T.quat2axisangle(obs["robot0_eef_quat"].copy())])
+            for k, v in {"ee_pos": ee[:3], "ee_ori": ee[3:], "ee_states": ee,
+                         "gripper_states": obs["robot0_gripper_qpos"], "joint_states": obs["robot0_joint_pos"],
+                         "agentview_rgb": obs["agentview_image"], "eye_in_hand_rgb": obs["robot0_eye_in_hand_image"]}.items():
+                rec[k].append(v)
+        demos.append((rec, states, actions))
     env.close()
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
@@ -180,21 +202,21 @@ def _write_libero_file(path, task_index: int, steps: int, size: int) -> list[np.
         data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Kitchen_Tabletop_Manipulation",
                                              "problem_name": "libero_kitchen_tabletop_manipulation",
                                              "env_kwargs": {}})
-        data.attrs["num_demos"] = 1
-        data.attrs["total"] = steps
-        demo = data.create_group("demo_0")
-        obs = demo.create_group("obs")
-        for k, v in rec.items():
-            obs.create_dataset(k, data=np.stack(v))
-        demo.create_dataset("actions", data=np.stack(actions))
-        demo.create_dataset("states", data=np.stack(states))
-        rewards = np.zeros(steps, np.uint8)
-        rewards[-1] = 1
-        demo.create_dataset("rewards", data=rewards)
-        demo.create_dataset("dones", data=rewards.copy())
-        demo.attrs["num_samples"] = steps
-        demo.attrs["init_state"] = states[0]
-    return after
+        data.attrs["num_demos"] = n_demos
+        data.attrs["total"] = steps * n_demos
+        for d, (rec, states, actions) in enumerate(demos):
+            demo = data.create_group(f"demo_{d}")
+            obs = demo.create_group("obs")
+            for k, v in rec.items():
+                obs.create_dataset(k, data=np.stack(v))
+            demo.create_dataset("actions", data=np.stack(actions))
+            demo.create_dataset("states", data=np.stack(states))
+            rewards = np.zeros(steps, np.uint8)
+            rewards[-1] = 1
+            demo.create_dataset("rewards", data=rewards)
+            demo.create_dataset("dones", data=rewards.copy())
+            demo.attrs["num_samples"] = steps
+            demo.attrs["init_state"] = states[0]
 
 
 def test_a_libero_file_imported_gives_the_env_features_step_for_step(tmp_path, libero, suite):
@@ -233,3 +255,34 @@ def test_a_libero_file_imported_gives_the_env_features_step_for_step(tmp_path, l
             assert np.abs(data[keys.STATE][j].numpy()[:3] - env.state()[:3]).max() < 0.005
     finally:
         env.close()
+
+
+@pytest.mark.slow
+def test_the_smoke_run_trains_on_imported_libero_files_and_scores_on_the_fixed_states(tmp_path, libero, monkeypatch):
+    # LIBERO's datasets are hub downloads: files of LIBERO's layout, made as in the test above, stand in.
+    from ppl_rl.cli import run_cli
+    from ppl_rl.config import SMOKE_SKILLS
+    from ppl_rl.data.hdf5 import import_hdf5
+
+    pre, life = SMOKE_SKILLS["libero_goal"]
+    suite = get_suite("libero_goal")
+    for name, n in [(s, 4) for s in pre] + [(s, 3) for s in life]:
+        path = tmp_path / f"{name}_demo.hdf5"
+        _write_libero_file(path, suite.skill(name).index, steps=12, size=32, n_demos=n)
+        import_hdf5(path, tmp_path / "demos", "libero_goal", name, state_keys=["ee_pos", "ee_ori", "gripper_states"],
+                    image_key="agentview_rgb", progress=False)
+    run_dir = tmp_path / "run"
+    recipes = Path(__file__).resolve().parents[2] / "recipes"
+    monkeypatch.syspath_prepend(str(recipes))
+    spec = importlib.util.spec_from_file_location("ppl_continual_recipe", recipes / "ppl_continual.py")
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)
+    spec.loader.exec_module(module)
+    run_cli(module.main, ["profile=smoke", "env.suite=libero", "policy.state=proprio",
+                                                   "method=ppl", f"data.root={tmp_path / 'demos'}",
+                                                   f"run_dir={run_dir}"])
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["suite"] == "libero_goal" and results["skills"]["lifelong"] == life
+    stage = results["stages"][1]
+    assert stage["checkpoints"][0]["seeds"] == [0, 1]  # evaluation: LIBERO's fixed states 0 and 1
+    assert min(stage["test"]["seeds"]) >= 50  # test episodes: sampled states
