@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from ppl_rl.envs import get_suite
+    from ppl_rl.envs import get_suite, suite_entry
 
     torch.set_num_threads(1)
     try:
@@ -86,6 +86,12 @@ def main(argv: list[str] | None = None) -> int:
             suite.skill(name)
     except (KeyError, ModuleNotFoundError) as err:  # their messages say what is valid / what to install
         print(f"error: {err.args[0]}", file=sys.stderr)
+        return 2
+    has_expert = suite_entry(args.suite).has_expert
+    without = [n for n in names if has_expert is not None and not has_expert(n)]
+    if without:  # nothing to measure: say so, once, rather than fail on each
+        print(f"error: {args.suite} has no scripted expert for {without}; its demonstrations are imported "
+              f"(recipes/import_hdf5.py)", file=sys.stderr)
         return 2
     ok = True
     width = max(22, *(len(n) for n in names))
