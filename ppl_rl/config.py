@@ -191,9 +191,12 @@ class PromptConfig:
     #: (default): true for the PPL methods, false for the others, resolved by :func:`load_config`.
     state_map: bool | None = field(default=None, metadata=LIFELONG_ONLY)
     #: How a sample's state map is mixed (:data:`~ppl_rl.modules.prompt_pool.STATE_MAP_MIXES`):
-    #: ``pool``, from every component in its scope; ``own``, from the components its own stage
-    #: added only (docs/PPL.md, section 5).
-    state_map_mix: str = field(default="pool", metadata=LIFELONG_ONLY)
+    #: ``own`` (default), from the components its own stage added only; ``pool``, from every
+    #: component in its scope. Level at seed 0 over the five skills (FWT 0.89 against 0.86, test
+    #: episodes 0.82 both); ``own`` removes what earlier skills' maps do to a new one (the fifth
+    #: skill 0.84 against 0.56), which grows with every skill, and loses what they give it
+    #: (docs/PPL.md, section 5).
+    state_map_mix: str = field(default="own", metadata=LIFELONG_ONLY)
 
 
 @dataclass
