@@ -793,7 +793,7 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
         try:
             given = OmegaConf.merge(base, extra, cli).env
             suite = resolve_suite(given)
-        except Exception:  # a bad setting: the merge below or validation names it
+        except Exception:  # noqa: BLE001  (a bad setting: the merge below or validation names it)
             suite = "tabletop"
         if suite != "tabletop":
             pre, life = SMOKE_SKILLS.get(suite, ([], []))

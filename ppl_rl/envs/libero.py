@@ -34,7 +34,7 @@ import importlib.util
 import io
 import math
 import os
-from functools import lru_cache, partial
+from functools import cache, partial
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -102,7 +102,7 @@ def _require_libero() -> None:
         raise ModuleNotFoundError(missing)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _benchmark(name: str):
     """LIBERO's benchmark object of ``name`` (task order 0, LIBERO's default)."""
     _require_libero()
@@ -142,7 +142,7 @@ def _state_layout(env) -> tuple[list[str], list[tuple[str, int]]]:
     objects = list(inner.objects_dict)
     joints = []
     model = inner.sim.model
-    for name, fixture in inner.fixtures_dict.items():
+    for fixture in inner.fixtures_dict.values():
         for j in getattr(fixture, "joints", []) or []:
             jid = model.joint_name2id(j)
             if model.jnt_type[jid] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):

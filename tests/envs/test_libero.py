@@ -24,6 +24,17 @@ from ppl_rl.evaluation.evaluate import FIXED_STATES_SEED, episode_seeds
 TASK = "turn_on_the_stove"
 
 
+def _recipe_main(name: str, monkeypatch):
+    """``main`` of ``recipes/<name>.py``, imported as the recipes import each other."""
+    recipes = Path(__file__).resolve().parents[2] / "recipes"
+    monkeypatch.syspath_prepend(str(recipes))
+    spec = importlib.util.spec_from_file_location(f"{name}_recipe", recipes / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)
+    spec.loader.exec_module(module)
+    return module.main
+
+
 @pytest.fixture(scope="module")
 def libero():
     return pytest.importorskip("libero.libero", reason="LIBERO is not installed here "
@@ -144,14 +155,8 @@ def test_a_run_on_demos_of_another_action_layout_stops_at_start(tmp_path, libero
 def test_collecting_demos_on_libero_is_refused_in_one_line(tmp_path, libero, capsys, monkeypatch):
     from ppl_rl.cli import run_cli
 
-    recipes = Path(__file__).resolve().parents[2] / "recipes"
-    monkeypatch.syspath_prepend(str(recipes))
-    spec = importlib.util.spec_from_file_location("collect_demos_recipe", recipes / "collect_demos.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, module)
-    spec.loader.exec_module(module)
     with pytest.raises(SystemExit) as exit_:
-        run_cli(module.main, ["suite=libero_goal", f"skills=[{TASK}]", "episodes=2", f"out={tmp_path}"])
+        run_cli(_recipe_main("collect_demos", monkeypatch), ["suite=libero_goal", f"skills=[{TASK}]", "episodes=2", f"out={tmp_path}"])
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and err.count("\n") == 1 and "has no scripted expert" in err
     assert not any(tmp_path.iterdir())
@@ -272,13 +277,7 @@ def test_the_smoke_run_trains_on_imported_libero_files_and_scores_on_the_fixed_s
         import_hdf5(path, tmp_path / "demos", "libero_goal", name, state_keys=["ee_pos", "ee_ori", "gripper_states"],
                     image_key="agentview_rgb", progress=False)
     run_dir = tmp_path / "run"
-    recipes = Path(__file__).resolve().parents[2] / "recipes"
-    monkeypatch.syspath_prepend(str(recipes))
-    spec = importlib.util.spec_from_file_location("ppl_continual_recipe", recipes / "ppl_continual.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, module)
-    spec.loader.exec_module(module)
-    run_cli(module.main, ["profile=smoke", "env.suite=libero", "policy.state=proprio",
+    run_cli(_recipe_main("ppl_continual", monkeypatch), ["profile=smoke", "env.suite=libero", "policy.state=proprio",
                                                    "method=ppl", f"data.root={tmp_path / 'demos'}",
                                                    f"run_dir={run_dir}"])
     results = json.loads((run_dir / "results.json").read_text())
