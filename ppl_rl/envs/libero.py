@@ -29,11 +29,13 @@ Example:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import importlib.util
 import io
 import math
 import os
+from collections import OrderedDict
 from functools import cache, partial
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -135,6 +137,60 @@ def quat2axisangle(quat: np.ndarray) -> np.ndarray:
     return (np.asarray(quat[:3], dtype=np.float64) * 2.0 * math.acos(w)) / den
 
 
+#: Closed envs' simulators kept for reuse: building one costs about 17 s and 0.5 GB (LIBERO loads
+#: its meshes and textures anew each time, and robosuite does not return all of it when closed), and
+#: an evaluation builds one per batched element. At most this many idle ones are kept, the least
+#: recently closed released first. A reused simulator is reset as a new one is (``env.reset()``,
+#: then the episode's initial state), so an episode is the same on either.
+MAX_IDLE_SIMS = 8
+_IDLE: OrderedDict[tuple, list] = OrderedDict()
+
+
+def _build_sim(bddl_file: str, render: bool, image_size: int, camera: str):
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        # With images, robosuite renders the one camera in its step, as LIBERO's env and files do.
+        sim = ControlEnv(bddl_file_name=bddl_file, has_renderer=False, has_offscreen_renderer=render,
+                         use_camera_obs=render, camera_names=[camera], camera_heights=image_size,
+                         camera_widths=image_size, horizon=10 * HORIZON, ignore_done=True, hard_reset=False)
+    model = sim.env.sim.model._model
+    # LIBERO's own lights, before any env recolours them (a reused simulator keeps its recolouring).
+    sim.native_lights = (model.light_diffuse.copy(), model.vis.headlight.ambient.copy(),
+                         model.vis.headlight.diffuse.copy())
+    return sim
+
+
+def _take_sim(key: tuple, build):
+    sims = _IDLE.get(key)
+    if not sims:
+        return build()
+    sim = sims.pop()
+    if not sims:
+        del _IDLE[key]
+    return sim
+
+
+def _give_back(key: tuple, sim) -> None:
+    _IDLE.setdefault(key, []).append(sim)
+    _IDLE.move_to_end(key)
+    while sum(len(v) for v in _IDLE.values()) > MAX_IDLE_SIMS:
+        oldest_key, oldest = next(iter(_IDLE.items()))
+        oldest.pop(0).close()
+        if not oldest:
+            del _IDLE[oldest_key]
+
+
+@atexit.register
+def release_idle_sims() -> None:
+    """Closes every idle simulator (at exit: robosuite's offscreen GL contexts left to the
+    interpreter's teardown can hang it)."""
+    while _IDLE:
+        _, sims = _IDLE.popitem()
+        for sim in reversed(sims):
+            sim.close()
+
+
 def _state_layout(env) -> tuple[list[str], list[tuple[str, int]]]:
     """The movable objects (in the BDDL's order) and the fixtures' joints ``(name, qpos address)``
     (cabinet drawers, stove knobs, microwave doors), sorted by name, of a LIBERO env."""
@@ -207,16 +263,9 @@ class LiberoEnv(SkillEnv):
         if skill.name not in names:
             raise KeyError(f"{skill.name!r} is not a task of {suite_name}; valid tasks are {names}.")
         self.task_index = names.index(skill.name)
-        from libero.libero.envs.env_wrapper import ControlEnv
-
-        with contextlib.redirect_stdout(io.StringIO()):
-            # With images, robosuite renders the one camera in its step, as LIBERO's env and files do.
-            self.libero = ControlEnv(
-                bddl_file_name=bench.get_task_bddl_file_path(self.task_index),
-                has_renderer=False, has_offscreen_renderer=bool(render), use_camera_obs=bool(render),
-                camera_names=[camera], camera_heights=image_size, camera_widths=image_size,
-                horizon=10 * HORIZON, ignore_done=True, hard_reset=False,
-            )
+        self._sim_key = (suite_name, skill.name, bool(render), int(image_size), camera)
+        self.libero = _take_sim(self._sim_key, partial(_build_sim, bench.get_task_bddl_file_path(self.task_index),
+                                                       bool(render), int(image_size), camera))
         self.fixed_states = np.asarray(bench.get_task_init_states(self.task_index))
         self._objects, self._joints = _state_layout(self.libero)
         sim = self.libero.env.sim
@@ -233,8 +282,7 @@ class LiberoEnv(SkillEnv):
         self.scene_option = mujoco.MjvOption()
         self.scene_option.geomgroup[0] = 0
         self._light_ids = np.arange(model.nlight)
-        self._native = (model.light_diffuse.copy(), model.vis.headlight.ambient.copy(),
-                        model.vis.headlight.diffuse.copy())
+        self._native = self.libero.native_lights
         self._obs: dict = {}
         self._start(seed)
 
@@ -251,6 +299,11 @@ class LiberoEnv(SkillEnv):
         env = self.libero
         if self.render_images:  # robosuite renders in its step: the lights of step 0 go first
             self.set_lights(self.lighting(0))
+        # robosuite's reset leaves the gripper's command integrator where the last episode left it
+        # (set to 0 only when the gripper model is built): back to 0, so that every episode starts
+        # as on a new env, whatever ran on this simulator before.
+        for robot in env.env.robots:
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
         with contextlib.redirect_stdout(io.StringIO()):
             self._obs = env.reset()  # a sampled state (LIBERO's placement initialiser, seeded)
             s = self.seed_value + max(self.episode_index, 0)
@@ -316,7 +369,10 @@ class LiberoEnv(SkillEnv):
         return self.libero.env.sim.data._data
 
     def _close_sim(self) -> None:
-        self.libero.close()
+        if self.libero is None:  # closed already
+            return
+        _give_back(self._sim_key, self.libero)  # kept for the next env of the same task
+        self.libero = None
 
 
 def _no_expert(env, seed: int = 0, noise: float = 0.1):

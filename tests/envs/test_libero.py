@@ -117,6 +117,28 @@ def test_seed_s_below_50_is_libero_fixed_state_s(env):
     assert torch.equal(env.reset()[keys.STATE], c) and not torch.equal(c, a[0])
 
 
+def test_a_closed_envs_simulator_is_reused_and_replays_the_same_episode(libero):
+    actions = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (4, 7)).astype(np.float32))
+
+    def episode(e):
+        td = e.reset()
+        states = [td[keys.STATE].clone()]
+        for a in actions:
+            td = e.step(td.set("action", a))["next"]
+            states.append(td[keys.STATE].clone())
+        return torch.stack(states)
+
+    a = make_env(suite="libero_goal", skill=TASK, render=False, seed=3)
+    sim, first = a.libero, episode(a)
+    a.close()
+    b = make_env(suite="libero_goal", skill=TASK, render=False, seed=3)
+    try:
+        assert b.libero is sim  # no new build
+        assert torch.equal(episode(b), first)
+    finally:
+        b.close()
+
+
 def test_step_takes_the_7d_action_and_reports_libero_success(env):
     env.set_seed(0)
     td = env.reset()
