@@ -142,7 +142,7 @@ def quat2axisangle(quat: np.ndarray) -> np.ndarray:
 #: an evaluation builds one per batched element. At most this many idle ones are kept, the least
 #: recently closed released first. A reused simulator is reset as a new one is (``env.reset()``,
 #: then the episode's initial state), so an episode is the same on either.
-MAX_IDLE_SIMS = 8
+MAX_IDLE_SIMS = 4
 _IDLE: OrderedDict[tuple, list] = OrderedDict()
 
 

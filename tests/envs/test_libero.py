@@ -299,9 +299,11 @@ def test_the_smoke_run_trains_on_imported_libero_files_and_scores_on_the_fixed_s
         import_hdf5(path, tmp_path / "demos", "libero_goal", name, state_keys=["ee_pos", "ee_ori", "gripper_states"],
                     image_key="agentview_rgb", progress=False)
     run_dir = tmp_path / "run"
-    run_cli(_recipe_main("ppl_continual", monkeypatch), ["profile=smoke", "env.suite=libero", "policy.state=proprio",
-                                                   "method=ppl", f"data.root={tmp_path / 'demos'}",
-                                                   f"run_dir={run_dir}"])
+    with pytest.raises(SystemExit) as exit_:
+        run_cli(_recipe_main("ppl_continual", monkeypatch), ["profile=smoke", "env.suite=libero", "policy.state=proprio",
+                                                       "method=ppl", f"data.root={tmp_path / 'demos'}",
+                                                       f"run_dir={run_dir}"])
+    assert exit_.value.code == 0
     results = json.loads((run_dir / "results.json").read_text())
     assert results["suite"] == "libero_goal" and results["skills"]["lifelong"] == life
     stage = results["stages"][1]
