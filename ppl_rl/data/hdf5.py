@@ -577,9 +577,11 @@ def _fresh_meta(path: Path, plan: _Plan, suite: str, skill: str, skill_index: in
 
 
 def _default_skill_index(suite: str, skill: str) -> int:
-    from ppl_rl.envs.suites import get_suite, list_suites  # the env stack: only when needed
+    from ppl_rl.envs.suites import get_suite, list_suites, suite_unavailable  # the env stack: only when needed
 
-    if suite in list_suites():
+    # A registered suite whose install is missing here (LIBERO outside .venv-libero) cannot name its
+    # skills' order: it counts as unregistered (0), as the docstring of import_hdf5 says.
+    if suite in list_suites() and suite_unavailable(suite) is None:
         names = get_suite(suite).skill_names
         if skill in names:
             return names.index(skill)
@@ -632,7 +634,8 @@ def import_hdf5(
             recorded by :func:`export_hdf5`, else :data:`DEFAULT_FLOW_BACKEND`. A
             flow stored by the export is re-used when the backend and the image size are unchanged.
         skill_index: the stored ``SKILL_ID``. Default ``None``: the per-step ids of an export, else
-            the skill's index in ``suite`` when ``suite`` is registered and holds ``skill``, else 0.
+            the skill's index in ``suite`` when ``suite`` is registered, installed here and holds
+            ``skill``, else 0 (import LIBERO's files under ``.venv-libero``, or pass it).
         allow_nonfinite: import NaN/Inf in the actions or the state as they are (recorded in the
             meta's ``nonfinite``). Default False: refused, naming the demo, the key and the first step.
         keep_source: keep what the folder does not hold exactly in ``<folder>/source.hdf5``, so that
