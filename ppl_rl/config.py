@@ -197,6 +197,13 @@ class PromptConfig:
     #: skill 0.84 against 0.56), which grows with every skill, and loses what they give it
     #: (docs/PPL.md, section 5).
     state_map_mix: str = field(default="own", metadata=LIFELONG_ONLY)
+    #: A lifelong stage's new components also carry a map ``T_m`` (D x D, zero at creation) of the
+    #: condition tokens, mixed as the state maps are (``state_map_mix``): the condition MLP and
+    #: the cross-attention read ``c + W c`` of every observation and text token. Like the state
+    #: maps, a part of the new components only (scoped BWT stays exactly 0); what it changes is
+    #: what a token means to the frozen condition MLP, the part the decomposition found a new skill
+    #: needs beside the encoder (docs/PPL.md, section 5). PPL methods only.
+    token_map: bool = field(default=False, metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -580,6 +587,11 @@ def check_prompt_config(q: PromptConfig, method: str) -> None:
     if not isinstance(q.state_map, bool):
         raise config_error("prompt.state_map", q.state_map, "must be true or false")
     check_choice("prompt.state_map_mix", q.state_map_mix, STATE_MAP_MIXES, what="state map mix")
+    if not isinstance(q.token_map, bool):
+        raise config_error("prompt.token_map", q.token_map, "must be true or false")
+    if q.token_map and not method.startswith("ppl"):
+        raise config_error("prompt.token_map", q.token_map,
+                           f"maps belong to prompt components; only the PPL methods read it, not method={method}")
     if q.state_map and not method.startswith("ppl"):
         raise config_error("prompt.state_map", q.state_map,
                            f"maps belong to prompt components; only the PPL methods read it, not method={method}")
@@ -650,6 +662,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "prompt.unfreeze": [],  # the decomposition diagnostic; nothing unfrozen before it
     "prompt.state_map": False,
     "prompt.state_map_mix": "pool",
+    "prompt.token_map": False,
     "policy.state_encoder": "flat",
     "baseline.lora_targets": "attention",
     "env.libero_suite": "libero_goal",  # read only with env.suite=libero, resolved at load

@@ -61,6 +61,10 @@ PROMPT_WEIGHTS = "prompt_weights"
 #: The pool's map of the normalised state ``W = sum_m alpha_m O_m``, float32 ``[S, S]``: the policy
 #: reads ``s + W s`` (``prompt.state_map``).
 PROMPT_STATE_MAP = "prompt_state_map"
+#: The pool's map of the condition tokens ``W = sum_m alpha_m T_m``, float32 ``[D, D]``: the
+#: transformer's condition MLP reads ``c + W c`` of every observation and text token ``c``
+#: (``prompt.token_map``).
+PROMPT_TOKEN_MAP = "prompt_token_map"
 #: Full predicted action chunk, float32 ``[horizon, A]``.
 ACTION_CHUNK = ACTION_CHUNK_KEY
 #: Boolean ``[horizon]``: True where a window's action step is padding past the episode end.

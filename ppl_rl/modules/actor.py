@@ -44,6 +44,7 @@ from ppl_rl.keys import (
     IS_INIT,
     PROMPT,
     PROMPT_STATE_MAP,
+    PROMPT_TOKEN_MAP,
     STATE,
     STATE_HISTORY,
     TEXT_EMBEDDING,
@@ -317,11 +318,15 @@ class DiffusionPolicy(nn.Module):
                 raise KeyError(f"normalisation stats need {key!r} (or {name!r}); got {list(stats)}")
         self.normalizer.set_stats(named)
 
-    def encode_obs(self, obs: Mapping | TensorDictBase, state_map: Tensor | None = None) -> Tensor:
+    def encode_obs(
+        self, obs: Mapping | TensorDictBase, state_map: Tensor | None = None, token_map: Tensor | None = None
+    ) -> Tensor:
         """Condition tokens ``[B, Tc, D]`` from an observation batch.
 
         ``state_map`` ``[B, S, S]`` (a prompt pool's :data:`~ppl_rl.keys.PROMPT_STATE_MAP`): the
-        state encoder reads ``s + W s`` of the normalised state ``s`` instead of ``s``. Given
+        state encoder reads ``s + W s`` of the normalised state ``s`` instead of ``s``.
+        ``token_map`` ``[B, D, D]`` (:data:`~ppl_rl.keys.PROMPT_TOKEN_MAP`): every token ``c``
+        returned is ``c + W c`` instead of ``c``. Given
         :data:`~ppl_rl.keys.IMAGE_FEATURES` ``[B, n_obs, D]`` (the image history through this
         policy's image encoder, computed earlier), they are the image tokens.
         """
@@ -354,11 +359,21 @@ class DiffusionPolicy(nn.Module):
         if self.text_proj is not None:
             text = _get(obs, TEXT_EMBEDDING, f"[B, {c.text_dim}]")
             tokens.append(self.text_proj(text.to(self.device).float()))
-        return torch.cat(tokens, dim=1)
+        cond = torch.cat(tokens, dim=1)
+        if token_map is not None:
+            if token_map.shape != (cond.shape[0], c.d_model, c.d_model):
+                raise ValueError(f"token_map must be [{cond.shape[0]}, {c.d_model}, {c.d_model}], "
+                                 f"got {tuple(token_map.shape)}")
+            cond = cond + torch.einsum("bij,btj->bti", token_map.to(cond), cond)
+        return cond
 
     # ------------------------------------------------------------------ training
     def compute_loss(
-        self, batch: Mapping | TensorDictBase, prompt: Tensor | None = None, state_map: Tensor | None = None
+        self,
+        batch: Mapping | TensorDictBase,
+        prompt: Tensor | None = None,
+        state_map: Tensor | None = None,
+        token_map: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Denoising loss on a batch of demonstration windows.
 
@@ -369,6 +384,7 @@ class DiffusionPolicy(nn.Module):
                 (``randn_like`` then ``randint`` from torch's global generator).
             prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
             state_map: ``[B, S, S]`` or ``None`` (:meth:`encode_obs`).
+            token_map: ``[B, D, D]`` or ``None`` (:meth:`encode_obs`).
 
         Returns:
             ``{"loss": scalar mse, "mse_per_sample": [B] (detached), "timesteps": [B],
@@ -381,7 +397,7 @@ class DiffusionPolicy(nn.Module):
                 f"{ACTION!r} must be [B, {c.horizon}, {c.action_dim}], got {tuple(action.shape)}"
             )
         x0 = self.normalizer.normalize("action", action.to(self.device).float())
-        cond = self.encode_obs(batch, state_map)
+        cond = self.encode_obs(batch, state_map, token_map)
         b = x0.shape[0]
         noise, t = _given(batch, DIFFUSION_NOISE), _given(batch, DIFFUSION_TIMESTEP)
         if (noise is None) != (t is None):
@@ -412,6 +428,7 @@ class DiffusionPolicy(nn.Module):
         generator: torch.Generator | None = None,
         noise: Tensor | None = None,
         state_map: Tensor | None = None,
+        token_map: Tensor | None = None,
     ) -> Tensor:
         """Sample an action chunk with DDIM, reusing the condition cache across steps.
 
@@ -422,12 +439,13 @@ class DiffusionPolicy(nn.Module):
             noise: the initial noise ``[B, horizon, A]`` itself (then ``generator`` is unused:
                 DDIM with ``eta = 0`` draws nothing after it).
             state_map: ``[B, S, S]`` or ``None`` (:meth:`encode_obs`).
+            token_map: ``[B, D, D]`` or ``None`` (:meth:`encode_obs`).
 
         Returns:
             Unnormalised actions ``[B, horizon, A]``; the chunk starts at the last observation step.
         """
         c = self.config
-        cond = self.encode_obs(obs, state_map)
+        cond = self.encode_obs(obs, state_map, token_map)
         scheduler = self.inference_scheduler
         cache = self.model.precompute_steps(self.model.encode_condition(cond, prompt), scheduler.timesteps)
         shape = (cond.shape[0], c.horizon, c.action_dim)
@@ -512,7 +530,7 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         if prompt_module is not None:
             in_keys += [k for k in getattr(prompt_module, "in_keys", []) if k not in in_keys]
         elif use_prompt:
-            in_keys += [PROMPT, PROMPT_STATE_MAP]  # optional: used when present
+            in_keys += [PROMPT, PROMPT_STATE_MAP, PROMPT_TOKEN_MAP]  # optional: used when present
         self.in_keys = in_keys + [EPISODE_SEED, EPISODE_STEP]  # optional: the episodes' noise streams
         self.out_keys = [ACTION_CHUNK]
         self.generator = None if seed is None else torch.Generator(device=policy.device).manual_seed(seed)
@@ -555,13 +573,14 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         if pad:
             sub = sub[torch.cat([torch.arange(n), torch.zeros(pad, dtype=torch.long)])]
         sub = sub.clone(False)
-        prompt = state_map = None
+        maps = {"prompt": None, "state_map": None, "token_map": None}
         if self.prompt_module is not None:
             sub = self.prompt_module(sub)
         if self.prompt_module is not None or self.use_prompt:
             # A prompt module may legitimately write no prompt (a skill learned without prompts).
-            prompt, state_map = sub.get(PROMPT, None), sub.get(PROMPT_STATE_MAP, None)
-        chunk = self.policy.predict_chunk(sub, prompt=prompt, noise=noise, state_map=state_map)[:n]
+            maps = {"prompt": sub.get(PROMPT, None), "state_map": sub.get(PROMPT_STATE_MAP, None),
+                    "token_map": sub.get(PROMPT_TOKEN_MAP, None)}
+        chunk = self.policy.predict_chunk(sub, noise=noise, **maps)[:n]
         tensordict.set(ACTION_CHUNK, chunk.reshape(*batch_shape, c.horizon, c.action_dim))
         return tensordict
 

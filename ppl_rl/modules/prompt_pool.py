@@ -13,6 +13,13 @@ With ``state_dim > 0`` every component also carries a map of the normalised stat
 the policy reads ``s + W s`` (:data:`~ppl_rl.keys.PROMPT_STATE_MAP`). A new skill's components can
 then re-read the observation (route an object that no earlier skill used to the inputs the frozen
 encoder reads) while an old skill's map, built from its own components, stays the same.
+
+With ``token_dim > 0`` every component also carries a map of the condition tokens
+``T_m in R^{D x D}`` (zero at creation), mixed the same way: the transformer's condition MLP reads
+``c + (sum alpha_m T_m) c`` of every observation and text token ``c``
+(:data:`~ppl_rl.keys.PROMPT_TOKEN_MAP`). A new skill's components can then change what a token
+means to the frozen condition MLP and cross-attention, which a state map (before the encoder) and a
+prompt (on the action tokens) cannot.
 """
 
 from __future__ import annotations
@@ -28,12 +35,13 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_STATE_MAP, PROMPT_WEIGHTS, SKILL_ID
+from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_STATE_MAP, PROMPT_TOKEN_MAP, PROMPT_WEIGHTS, SKILL_ID
 from ppl_rl.seeds import POOL_SEED_FACTOR
 
 POOL_MODES = ("open", "scoped")
-#: How a sample's state map is mixed: ``pool`` from every component in its scope (``sum alpha_m
-#: O_m``), ``own`` from the newest chunk in its scope only (the components its own stage added).
+#: How a sample's state map (and token map) is mixed: ``pool`` from every component in its scope
+#: (``sum alpha_m O_m``), ``own`` from the newest chunk in its scope only (the components its own
+#: stage added).
 STATE_MAP_MIXES = ("pool", "own")
 #: Initialisations of an expansion's components (:meth:`PrimitivePromptPool.expand`).
 NEW_COMPONENT_INITS = ("random", "query")
@@ -94,8 +102,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
 
     Call it on a TensorDict (reads ``PROMPT_QUERY`` and, in ``"scoped"`` mode, ``SKILL_ID``;
     writes ``PROMPT`` ``[..., n_layers, Lp, D]``, ``PROMPT_WEIGHTS`` ``[..., M]`` and, with
-    ``state_dim``, ``PROMPT_STATE_MAP`` ``[..., S, S]``) or on a tensor query ``[..., Dq]``
-    (returns ``(prompt, weights)``; :meth:`compute_all` also returns the state map).
+    ``state_dim``, ``PROMPT_STATE_MAP`` ``[..., S, S]``, with ``token_dim``, ``PROMPT_TOKEN_MAP``
+    ``[..., D, D]``) or on a tensor query ``[..., Dq]`` (returns ``(prompt, weights)``;
+    :meth:`compute_outputs` returns every output).
 
     Components are stored as one chunk per stage (``nn.ParameterList`` ``P``, ``K``, ``A``) so
     that a stage's components can be frozen as a whole. In ``"open"`` mode every component takes
@@ -124,6 +133,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
             scope only, i.e. the components its own stage added (in ``"open"`` mode, the newest
             chunk of the pool). With ``"own"``, later skills' maps never act on an old skill's
             state and earlier skills' maps never act on a new one's.
+        token_dim: ``D > 0`` gives every component a map of the condition tokens ``T_m [D, D]``,
+            zero at creation (``T``, one entry per chunk), mixed as the state maps are
+            (``state_map_mix``). Default 0: none.
 
     Example:
         >>> import torch
@@ -151,8 +163,12 @@ class PrimitivePromptPool(TensorDictModuleBase):
         seed: int = 0,
         state_dim: int = 0,
         state_map_mix: str = "pool",
+        token_dim: int = 0,
     ) -> None:
         super().__init__()
+        if int(token_dim) < 0:
+            raise ValueError(f"PrimitivePromptPool: token_dim must be >= 0, got {token_dim}")
+        self.token_dim = int(token_dim)
         if int(state_dim) < 0:
             raise ValueError(f"PrimitivePromptPool: state_dim must be >= 0, got {state_dim}")
         if state_map_mix not in STATE_MAP_MIXES:
@@ -177,13 +193,16 @@ class PrimitivePromptPool(TensorDictModuleBase):
         self.prompt_init_std = float(prompt_init_std)
         self.scope_key = scope_key
         self.in_keys = [PROMPT_QUERY]
-        self.out_keys = [PROMPT, PROMPT_WEIGHTS] + ([PROMPT_STATE_MAP] if self.state_dim else [])
+        self.out_keys = ([PROMPT, PROMPT_WEIGHTS] + ([PROMPT_STATE_MAP] if self.state_dim else [])
+                         + ([PROMPT_TOKEN_MAP] if self.token_dim else []))
         self.seed = int(seed)
         self.P = nn.ParameterList()
         self.K = nn.ParameterList()
         self.A = nn.ParameterList()
         #: State maps per chunk (empty without ``state_dim``).
         self.O = nn.ParameterList()
+        #: Condition-token maps per chunk (empty without ``token_dim``).
+        self.T = nn.ParameterList()
         #: skill (int id or instruction string) -> number of components when it was registered.
         self.skills: dict[int | str, int] = {}
         self.mode = mode
@@ -266,14 +285,27 @@ class PrimitivePromptPool(TensorDictModuleBase):
         self.A.append(nn.Parameter(a.to(device)))
         if self.state_dim:
             self.O.append(nn.Parameter(torch.zeros(int(n), self.state_dim, self.state_dim, device=device)))
+        if self.token_dim:
+            self.T.append(nn.Parameter(torch.zeros(int(n), self.token_dim, self.token_dim, device=device)))
+
+    @property
+    def map_names(self) -> tuple[str, ...]:
+        """The per-chunk map lists this pool has: ``O`` (with ``state_dim``), ``T`` (with
+        ``token_dim``)."""
+        return (("O",) if self.state_dim else ()) + (("T",) if self.token_dim else ())
 
     @property
     def chunk_lists(self) -> tuple[nn.ParameterList, ...]:
-        """The per-chunk parameter lists: ``P``, ``K``, ``A`` and (with ``state_dim``) ``O``."""
-        return (self.P, self.K, self.A, self.O) if self.state_dim else (self.P, self.K, self.A)
+        """The per-chunk parameter lists: ``P``, ``K``, ``A``, then the maps (:attr:`map_names`)."""
+        return (self.P, self.K, self.A) + tuple(getattr(self, n) for n in self.map_names)
+
+    def map_parameters(self) -> list[nn.Parameter]:
+        """Every chunk's map parameters (``O`` and ``T``): what lifelong components add, 0 in
+        pre-training."""
+        return [p for n in self.map_names for p in getattr(self, n)]
 
     def freeze_old(self) -> None:
-        """Freezes every chunk but the newest (its P, K, A and O stay trainable)."""
+        """Freezes every chunk but the newest (its P, K, A and maps stay trainable)."""
         last = len(self.P) - 1
         for plist in self.chunk_lists:
             for i, param in enumerate(plist):
@@ -324,7 +356,7 @@ class PrimitivePromptPool(TensorDictModuleBase):
     # ------------------------------------------------------------------ computation
     def _combine(
         self, q: torch.Tensor, n: int, exact: bool
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         # Uses exactly the first n components: slicing (not masking) keeps a scoped skill's
         # arithmetic identical whatever was appended later, hence bit-for-bit equal outputs.
         chunks, count = [], 0
@@ -337,26 +369,34 @@ class PrimitivePromptPool(TensorDictModuleBase):
         P, K, A = (torch.cat([c[j] for c in chunks]) for j in range(3))
         alpha = F.cosine_similarity(q.unsqueeze(-2) * A, K, dim=-1)  # [B, n]
         prompt = _mix(alpha, P.reshape(P.shape[0], -1), exact).reshape(q.shape[0], *P.shape[1:])
-        state_map = None
-        if self.state_dim:
+        maps = {}
+        for j, name in enumerate(self.map_names, start=3):
             if self.state_map_mix == "own":  # the newest chunk in scope: the skill's own stage
-                O, a = chunks[-1][3], alpha[:, alpha.shape[1] - chunks[-1][3].shape[0]:]
+                M, a = chunks[-1][j], alpha[:, alpha.shape[1] - chunks[-1][j].shape[0]:]
             else:
-                O, a = torch.cat([c[3] for c in chunks]), alpha
-            state_map = _mix(a, O.reshape(O.shape[0], -1), exact).reshape(q.shape[0], *O.shape[1:])
-        return prompt, alpha, state_map
+                M, a = torch.cat([c[j] for c in chunks]), alpha
+            maps[name] = _mix(a, M.reshape(M.shape[0], -1), exact).reshape(q.shape[0], *M.shape[1:])
+        return prompt, alpha, maps
 
     def compute(
         self, query: torch.Tensor, skill: torch.Tensor | Sequence[int | str] | None = None, mode: str | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Prompt and weights for a tensor query (:meth:`compute_all` without the state map)."""
-        prompt, alpha, _ = self.compute_all(query, skill, mode)
-        return prompt, alpha
+        """Prompt and weights for a tensor query (:meth:`compute_outputs` without the maps)."""
+        out = self.compute_outputs(query, skill, mode)
+        return out[PROMPT], out[PROMPT_WEIGHTS]
 
     def compute_all(
         self, query: torch.Tensor, skill: torch.Tensor | Sequence[int | str] | None = None, mode: str | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Prompt, weights and state map for a tensor query.
+        """Prompt, weights and state map (``None`` without ``state_dim``) for a tensor query
+        (:meth:`compute_outputs`, which also gives the token map)."""
+        out = self.compute_outputs(query, skill, mode)
+        return out[PROMPT], out[PROMPT_WEIGHTS], out.get(PROMPT_STATE_MAP)
+
+    def compute_outputs(
+        self, query: torch.Tensor, skill: torch.Tensor | Sequence[int | str] | None = None, mode: str | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Every output of the pool for a tensor query, by key (:attr:`out_keys`).
 
         Args:
             query: float ``[..., Dq]``.
@@ -365,8 +405,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
             mode: ``"open"`` or ``"scoped"`` for this call; ``None`` (default) uses :attr:`mode`.
 
         Returns:
-            ``prompt`` ``[..., n_layers, Lp, D]``, ``weights`` ``[..., M]`` (0 out of scope) and
-            the state map ``[..., S, S]`` (``None`` without ``state_dim``).
+            ``PROMPT`` ``[..., n_layers, Lp, D]``, ``PROMPT_WEIGHTS`` ``[..., M]`` (0 out of
+            scope), and where the pool has them ``PROMPT_STATE_MAP`` ``[..., S, S]`` and
+            ``PROMPT_TOKEN_MAP`` ``[..., D, D]``.
         """
         if query.ndim < 1 or query.shape[-1] != self.query_dim:
             raise ValueError(
@@ -376,26 +417,26 @@ class PrimitivePromptPool(TensorDictModuleBase):
         lead = query.shape[:-1]
         q = query.reshape(-1, self.query_dim)
         m = self.num_components
-        s = self.state_dim
+        shapes = {"O": (self.state_dim,) * 2, "T": (self.token_dim,) * 2}
         if mode == "open":
-            prompt, alpha, state_map = self._combine(q, m, exact=False)
+            prompt, alpha, maps = self._combine(q, m, exact=False)
         else:
             scopes = self._scopes(skill, q.shape[0])
             prompt = q.new_zeros(q.shape[0], self.n_layers, self.prompt_length, self.embed_dim)
             alpha = q.new_zeros(q.shape[0], m)
-            state_map = q.new_zeros(q.shape[0], s, s) if s else None
+            maps = {name: q.new_zeros(q.shape[0], *shapes[name]) for name in self.map_names}
             for n in sorted(set(scopes)):
                 idx = torch.tensor([i for i, sc in enumerate(scopes) if sc == n], device=q.device)
-                p_n, a_n, w_n = self._combine(q[idx], n, exact=True)
+                p_n, a_n, maps_n = self._combine(q[idx], n, exact=True)
                 prompt = prompt.index_copy(0, idx, p_n)
                 alpha = alpha.index_copy(0, idx, F.pad(a_n, (0, m - n)))
-                if s:
-                    state_map = state_map.index_copy(0, idx, w_n)
-        return (
-            prompt.reshape(*lead, self.n_layers, self.prompt_length, self.embed_dim),
-            alpha.reshape(*lead, m),
-            None if state_map is None else state_map.reshape(*lead, s, s),
-        )
+                maps = {name: maps[name].index_copy(0, idx, maps_n[name]) for name in maps}
+        out = {PROMPT: prompt.reshape(*lead, self.n_layers, self.prompt_length, self.embed_dim),
+               PROMPT_WEIGHTS: alpha.reshape(*lead, m)}
+        for name, key in (("O", PROMPT_STATE_MAP), ("T", PROMPT_TOKEN_MAP)):
+            if name in maps:
+                out[key] = maps[name].reshape(*lead, *shapes[name])
+        return out
 
     def _scopes(self, skill: Any, batch: int) -> list[int]:
         if skill is None:
@@ -447,11 +488,8 @@ class PrimitivePromptPool(TensorDictModuleBase):
                 from ppl_rl.modules.text import _flatten_strings
 
                 skill, _ = _flatten_strings(skill, self.scope_key)
-        prompt, alpha, state_map = self.compute_all(query, skill, mode)
-        tensordict.set(PROMPT, prompt)
-        tensordict.set(PROMPT_WEIGHTS, alpha)
-        if state_map is not None:
-            tensordict.set(PROMPT_STATE_MAP, state_map)
+        for key, value in self.compute_outputs(query, skill, mode).items():
+            tensordict.set(key, value)
         return tensordict
 
     # ------------------------------------------------------------------ persistence
@@ -470,14 +508,15 @@ class PrimitivePromptPool(TensorDictModuleBase):
         sizes = []
         while f"{prefix}P.{len(sizes)}" in state_dict:
             sizes.append(state_dict[f"{prefix}P.{len(sizes)}"].shape[0])
-        if self.state_dim:
-            # A pool saved without state maps (a pre-training made without them) loads with zero
-            # maps: the function it computed, since ``s + 0 s = s``.
-            for i, size in enumerate(sizes):
-                state_dict.setdefault(f"{prefix}O.{i}", torch.zeros(size, self.state_dim, self.state_dim))
+        # A pool saved without maps (a pre-training made without them) loads with zero maps: the
+        # function it computed, since ``s + 0 s = s``.
+        for name, dim in (("O", self.state_dim), ("T", self.token_dim)):
+            if dim:
+                for i, size in enumerate(sizes):
+                    state_dict.setdefault(f"{prefix}{name}.{i}", torch.zeros(size, dim, dim))
         if sizes and sizes != self.chunk_sizes:
             device = self.P[0].device
-            for name in ("P", "K", "A") + (("O",) if self.state_dim else ()):
+            for name in ("P", "K", "A") + self.map_names:
                 plist = nn.ParameterList(
                     nn.Parameter(torch.empty_like(state_dict[f"{prefix}{name}.{i}"], device=device))
                     for i in range(len(sizes))
@@ -491,7 +530,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
         return (
             f"chunks={self.chunk_sizes}, n_layers={self.n_layers}, prompt_length={self.prompt_length}, "
             f"embed_dim={self.embed_dim}, query_dim={self.query_dim}, mode={self.mode!r}, "
-            f"skills={len(self.skills)}" + (f", state_dim={self.state_dim}" if self.state_dim else "")
+            f"skills={len(self.skills)}"
+            + (f", state_dim={self.state_dim}" if self.state_dim else "")
+            + (f", token_dim={self.token_dim}" if self.token_dim else "")
         )
 
 

@@ -19,6 +19,7 @@ from ppl_rl.keys import (
     IMAGE_HISTORY,
     PROMPT,
     PROMPT_STATE_MAP,
+    PROMPT_TOKEN_MAP,
     STATE_HISTORY,
     TEXT_EMBEDDING,
 )
@@ -158,8 +159,9 @@ class DiffusionLoss(LossModule):
         for key in (DIFFUSION_NOISE, DIFFUSION_TIMESTEP):  # drawn by the caller (data-parallel training)
             if key in tensordict.keys(True):
                 batch[key] = tensordict.get(key)
-        # A prompt pool with state maps writes one beside the prompt (prompt.state_map).
-        out = self.policy.compute_loss(batch, prompt=prompt, state_map=tensordict.get(PROMPT_STATE_MAP, None))
+        # A prompt pool with maps writes them beside the prompt (prompt.state_map, prompt.token_map).
+        out = self.policy.compute_loss(batch, prompt=prompt, state_map=tensordict.get(PROMPT_STATE_MAP, None),
+                                       token_map=tensordict.get(PROMPT_TOKEN_MAP, None))
 
         result = {"loss_diffusion": out["loss"]}
         if "moe_balance" in out:

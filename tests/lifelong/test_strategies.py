@@ -407,6 +407,22 @@ def test_state_maps_train_in_lifelong_stages_only_and_reach_the_policy():
             load_config(["profile=smoke", f"method={method}", "prompt.state_map=true"])
 
 
+def test_token_maps_train_in_lifelong_stages_only_and_reach_the_policy():
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.state_map=true", "prompt.token_map=true"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    _, trainable = _grads(s, cfg, s.setup_pretrain(), skill_id=0)
+    assert "pool.P.0" in trainable and not {"pool.O.0", "pool.T.0"} & trainable  # maps stay 0
+    s.register_skill("grasp_cube", 0)
+    with_grad, trainable = _grads(s, cfg, s.setup_stage(1, "grasp_banana", 4))
+    assert with_grad == trainable == {f"pool.{x}.1" for x in ("P", "K", "A", "O", "T")}
+    d = cfg.policy.d_model
+    per_component = (cfg.policy.n_layers * cfg.prompt.prompt_length * d + 2 * cfg.prompt.query_dim
+                     + S * S + d * d)
+    assert s.trainable_parameters() == cfg.prompt.m_new * per_component
+    with pytest.raises(ValueError, match="prompt.token_map"):
+        load_config(["profile=smoke", "method=lora", "prompt.token_map=true"])
+
+
 @pytest.mark.parametrize("method", ["multitask", "lora", "ppl"])
 def test_entity_state_encoder_gives_one_token_per_entity_and_step(method):
     from ppl_rl.envs.entities import tabletop_entities

@@ -168,9 +168,9 @@ class _CountingPolicy:
         self.calls = []
         self.inner = policy.predict_chunk
 
-        def predict(obs, prompt=None, generator=None, noise=None, state_map=None):
+        def predict(obs, prompt=None, generator=None, noise=None, state_map=None, token_map=None):
             self.calls.append((obs.batch_size[0], None if prompt is None else prompt.shape))
-            return self.inner(obs, prompt, generator, noise, state_map)
+            return self.inner(obs, prompt, generator, noise, state_map, token_map)
 
         policy.predict_chunk = predict
 
@@ -455,3 +455,19 @@ def test_a_state_map_is_what_the_encoder_reads():
     assert not torch.allclose(policy.encode_obs({STATE_HISTORY: state}, (swap - torch.eye(4)).expand(3, 4, 4)), tokens)
     with pytest.raises(ValueError, match=r"state_map must be \[3, 4, 4\]"):
         policy.predict_chunk({STATE_HISTORY: state}, noise=noise, state_map=torch.zeros(3, 4))
+
+
+def test_a_token_map_is_what_the_condition_mlp_reads():
+    policy = DiffusionPolicy(state_dim=4, action_dim=2, d_model=16, n_layers=1).eval()
+    policy.set_normalization_stats({"state": dict(min=-torch.ones(4), max=torch.ones(4)),
+                                    "action": dict(min=-torch.ones(2), max=torch.ones(2))})
+    obs = {STATE_HISTORY: torch.rand(3, 2, 4) * 2 - 1}
+    tokens = policy.encode_obs(obs)
+    w = torch.randn(3, 16, 16) * 0.1
+    assert torch.allclose(policy.encode_obs(obs, token_map=w), tokens + torch.einsum("bij,btj->bti", w, tokens))
+    noise = torch.randn(3, policy.config.horizon, 2)
+    plain = policy.predict_chunk(obs, noise=noise)
+    assert torch.equal(policy.predict_chunk(obs, noise=noise, token_map=torch.zeros(3, 16, 16)), plain)
+    assert not torch.allclose(policy.predict_chunk(obs, noise=noise, token_map=w), plain)
+    with pytest.raises(ValueError, match=r"token_map must be \[3, 16, 16\]"):
+        policy.predict_chunk(obs, noise=noise, token_map=torch.zeros(3, 4, 4))

@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 
-from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_STATE_MAP, PROMPT_WEIGHTS, SKILL_ID
+from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_STATE_MAP, PROMPT_TOKEN_MAP, PROMPT_WEIGHTS, SKILL_ID
 from ppl_rl.modules.prompt_pool import PrimitivePromptPool, orthogonal_rows, split_prompt
 
 L, LP, D, DQ = 2, 4, 8, 12
@@ -292,3 +292,38 @@ def test_state_maps_mix_by_the_weights_and_keep_old_skills_exact():
     assert torch.equal(fresh.compute(query)[0], plain.compute(query)[0])
     with pytest.raises(ValueError, match="state_dim must be >= 0"):
         make_pool(3, state_dim=-1)
+
+
+def test_token_maps_mix_like_state_maps_and_keep_old_skills_exact():
+    pool = make_pool(3, state_dim=4, token_dim=D, state_map_mix="own")
+    assert pool.out_keys == [PROMPT, PROMPT_WEIGHTS, PROMPT_STATE_MAP, PROMPT_TOKEN_MAP]
+    query = torch.randn(3, DQ)
+    out = pool.compute_outputs(query)
+    assert out[PROMPT_TOKEN_MAP].shape == (3, D, D) and torch.count_nonzero(out[PROMPT_TOKEN_MAP]) == 0
+    pool.register_skill(0)
+    for skill in (1, 2):
+        pool.expand(2)
+        pool.freeze_old()
+        pool.register_skill(skill)
+    assert {n for n, p in pool.named_parameters() if p.requires_grad} == {"P.2", "K.2", "A.2", "O.2", "T.2"}
+    with torch.no_grad():
+        for t in pool.T:
+            t.normal_()
+    skills = torch.tensor([0, 1, 2])
+    out = pool.compute_outputs(query, skills, mode="scoped")
+    for b, (lo, hi) in {0: (0, 3), 1: (3, 5), 2: (5, 7)}.items():  # each skill's own chunk
+        want = torch.einsum("m,mij->ij", out[PROMPT_WEIGHTS][b, lo:hi], pool.T[b])
+        assert torch.allclose(out[PROMPT_TOKEN_MAP][b], want, atol=1e-5)
+    # Training a later chunk leaves the earlier skills' token maps the same bits.
+    with torch.no_grad():
+        pool.T[2].normal_()
+    after = pool.compute_outputs(query, skills, mode="scoped")[PROMPT_TOKEN_MAP]
+    assert torch.equal(after[:2], out[PROMPT_TOKEN_MAP][:2]) and not torch.equal(after[2], out[PROMPT_TOKEN_MAP][2])
+    # A pool saved without token maps loads with zero ones.
+    fresh = make_pool(3, state_dim=4, token_dim=D)
+    plain = make_pool(3, state_dim=4)
+    plain.expand(2)
+    fresh.load_state_dict(plain.state_dict())
+    assert fresh.chunk_sizes == [3, 2] and all(torch.count_nonzero(t) == 0 for t in fresh.T)
+    with pytest.raises(ValueError, match="token_dim must be >= 0"):
+        make_pool(3, token_dim=-1)

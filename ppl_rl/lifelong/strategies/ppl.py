@@ -25,7 +25,8 @@ class PPLStrategy(Strategy):
     Pre-training trains backbone, query network and ``M_pre`` components jointly; each lifelong
     skill appends ``M_new`` components (orthogonal to the others) and trains only those. With
     ``prompt.state_map`` a lifelong stage's components also carry maps of the normalised state
-    (:class:`~ppl_rl.modules.prompt_pool.PrimitivePromptPool`, ``state_dim``).
+    (:class:`~ppl_rl.modules.prompt_pool.PrimitivePromptPool`, ``state_dim``), with
+    ``prompt.token_map`` maps of the condition tokens (``token_dim``).
     """
 
     name = "ppl"
@@ -45,6 +46,7 @@ class PPLStrategy(Strategy):
             n0, n_layers=cfg.policy.n_layers, prompt_length=length, embed_dim=cfg.policy.d_model,
             query_dim=pc.query_dim, seed=cfg.seed, prompt_init_std=initial_prompt_std(cfg),
             state_dim=state_dim if pc.state_map else 0, state_map_mix=pc.state_map_mix,
+            token_dim=cfg.policy.d_model if pc.token_map else 0,
         )
         #: The pool takes part once it holds trained components (always, with pre-trained prompts).
         self.pool_active = self.pretrain_prompts
@@ -83,10 +85,11 @@ class PPLStrategy(Strategy):
         groups = [{"params": list(self.policy.parameters()), "lr": self.cfg.train.lr_backbone}]
         if self.pretrain_prompts:
             groups[0]["params"] += list(self.query.parameters())
-            # State maps (prompt.state_map) are what lifelong components add: pre-training trains
-            # the state encoder itself, and its components' maps stay 0.
-            self.pool.O.requires_grad_(False)
-            maps = {id(p) for p in self.pool.O.parameters()}
+            # State and token maps (prompt.state_map, prompt.token_map) are what lifelong
+            # components add: pre-training trains the encoders themselves, and its maps stay 0.
+            maps = {id(p) for p in self.pool.map_parameters()}
+            for p in self.pool.map_parameters():
+                p.requires_grad_(False)
             groups.append({"params": [p for p in self.pool.parameters() if id(p) not in maps],
                            "lr": self.cfg.train.lr_prompt})
         else:
