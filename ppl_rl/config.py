@@ -204,6 +204,10 @@ class PromptConfig:
     #: what a token means to the frozen condition MLP, the part the decomposition found a new skill
     #: needs beside the encoder (docs/PPL.md, section 5). PPL methods only.
     token_map: bool = field(default=False, metadata=LIFELONG_ONLY)
+    #: Learning rate of the token maps (Adam). Below the prompts' ``train.lr_lifelong``: Adam moves
+    #: every entry by about the rate per step, so a map's first step changes a token by about
+    #: ``rate * D`` (D = 128 inputs) where a state map's changes the state by ``rate * S``.
+    token_map_lr: float = field(default=1e-2, metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -589,6 +593,7 @@ def check_prompt_config(q: PromptConfig, method: str) -> None:
     check_choice("prompt.state_map_mix", q.state_map_mix, STATE_MAP_MIXES, what="state map mix")
     if not isinstance(q.token_map, bool):
         raise config_error("prompt.token_map", q.token_map, "must be true or false")
+    check_float("prompt.token_map_lr", q.token_map_lr, 0.0, lo_open=True)
     if q.token_map and not method.startswith("ppl"):
         raise config_error("prompt.token_map", q.token_map,
                            f"maps belong to prompt components; only the PPL methods read it, not method={method}")
@@ -663,6 +668,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "prompt.state_map": False,
     "prompt.state_map_mix": "pool",
     "prompt.token_map": False,
+    "prompt.token_map_lr": 1e-2,  # read only with token maps
     "policy.state_encoder": "flat",
     "baseline.lora_targets": "attention",
     "env.libero_suite": "libero_goal",  # read only with env.suite=libero, resolved at load

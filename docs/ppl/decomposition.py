@@ -3,6 +3,7 @@
 
     python docs/ppl/decomposition.py runs/decomp [--out docs/ppl/decomposition.md] [--figure docs/ppl/decomposition.png]
     python docs/ppl/decomposition.py docs/results/decomp      (the same from the committed raw files)
+    python docs/ppl/decomposition.py docs/results/decomp_defaults --set defaults   (the second table)
 
 One row per finished probe: what the lifelong stages train (``prompt.unfreeze`` and the other
 settings that differ from ``base``), the parameters a stage trains, the success of each skill at each
@@ -17,10 +18,17 @@ import argparse
 import json
 from pathlib import Path
 
-SKILLS = ["grasp_banana", "place_cube_on_plate", "put_mug_in_drawer"]
-ORDER = ["base", "+state_encoder", "+cross_attn", "+text_proj", "+cond_encoder", "+final", "+backbone",
-         "+self_attn", "+ffn", "m_new20", "steps8000", "lr1e-2", "lr1e-1", "entity", "state_map",
-         "entity+state_map"]
+#: Per set of rows (``run_decomposition.sh --set``): its lifelong skills and its probes in order.
+SETS = {
+    "flat": (["grasp_banana", "place_cube_on_plate", "put_mug_in_drawer"],
+             ["base", "+state_encoder", "+cross_attn", "+text_proj", "+cond_encoder", "+final", "+backbone",
+              "+self_attn", "+ffn", "m_new20", "steps8000", "lr1e-2", "lr1e-1", "entity", "state_map",
+              "entity+state_map"]),
+    "defaults": (["place_cube_on_plate", "close_drawer", "put_mug_in_drawer"],
+                 ["base", "token_map", "+cond_encoder", "+cross_attn", "+ffn", "+self_attn", "+state_encoder",
+                  "+final", "+backbone", "m_new20", "lr1e-2"]),
+}
+SKILLS, ORDER = SETS["flat"]
 
 
 def load(run: Path) -> dict | None:
@@ -56,7 +64,8 @@ def row(name: str, r: dict) -> str:
     bwt_pre = scoped.get("bwt_pretrain")
     params = sorted({st["trainable_parameters"] for st in r["stages"][1:]})
     pre = r["pretrain"]["mean"]
-    cmd = f"`bash docs/ppl/run_decomposition.sh {name}`"
+    flag = "" if SKILLS == SETS["flat"][0] else "--set defaults "
+    cmd = f"`bash docs/ppl/run_decomposition.sh {flag}{name}`"
     fmt = lambda x: "–" if x is None else f"{x:+.2f}" if x < 0 else f"{x:.2f}"  # noqa: E731
     return (f"| {name} | {pre:.2f} | {'/'.join(map(str, params))} | " + " | ".join(cells)
             + f" | {fwt:.2f} | {fmt(test)} | {fmt(bwt)} | {fmt(bwt_pre)} | {cmd} |")
@@ -106,7 +115,10 @@ def main() -> None:
     p.add_argument("root", type=Path)
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--figure", type=Path, default=None)
+    p.add_argument("--set", choices=sorted(SETS), default="flat", help="which table (run_decomposition.sh --set)")
     a = p.parse_args()
+    global SKILLS, ORDER
+    SKILLS, ORDER = SETS[a.set]
     text = table(a.root)
     if a.out:
         a.out.write_text(text)

@@ -413,7 +413,10 @@ def test_token_maps_train_in_lifelong_stages_only_and_reach_the_policy():
     _, trainable = _grads(s, cfg, s.setup_pretrain(), skill_id=0)
     assert "pool.P.0" in trainable and not {"pool.O.0", "pool.T.0"} & trainable  # maps stay 0
     s.register_skill("grasp_cube", 0)
-    with_grad, trainable = _grads(s, cfg, s.setup_stage(1, "grasp_banana", 4))
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    assert [g["lr"] for g in groups] == [cfg.train.lr_lifelong, cfg.prompt.token_map_lr]
+    assert groups[1]["params"] == [s.pool.T[1]]
+    with_grad, trainable = _grads(s, cfg, groups)
     assert with_grad == trainable == {f"pool.{x}.1" for x in ("P", "K", "A", "O", "T")}
     d = cfg.policy.d_model
     per_component = (cfg.policy.n_layers * cfg.prompt.prompt_length * d + 2 * cfg.prompt.query_dim

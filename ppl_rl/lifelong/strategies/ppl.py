@@ -107,9 +107,13 @@ class PPLStrategy(Strategy):
             self.query.requires_grad_(True)
             self.pool_active = True
         self.pool.freeze_old()
-        params = [p for p in self.pool.parameters() if p.requires_grad]
+        token_maps = {id(p) for p in self.pool.T.parameters()}
+        params = [p for p in self.pool.parameters() if p.requires_grad and id(p) not in token_maps]
         lr = self.lifelong_lr()
         groups = [{"params": params, "lr": lr}]
+        if self.pool.token_dim:
+            groups.append({"params": [p for p in self.pool.T.parameters() if p.requires_grad],
+                           "lr": self.cfg.prompt.token_map_lr})
         q = [p for p in self.query.parameters() if p.requires_grad]
         if q:
             groups.append({"params": q, "lr": lr})
