@@ -13,11 +13,12 @@
 #              are pinned here so that the rows reproduce under today's defaults.
 #   defaults   (the second table) today's defaults (entity encoder, own state maps) on the three
 #              skills still below sequential fine-tuning: place_cube_on_plate, close_drawer,
-#              put_mug_in_drawer; out: runs/decomp_defaults. PRETRAIN=<run> makes `base` copy that
-#              run's pre-training instead of pre-training itself; DATA=<demos> sets data.root.
+#              put_mug_in_drawer, 2 checkpoints per stage (the study's protocol); run folders
+#              runs/s0/decomp_<probe>. PRETRAIN=<run> makes `base` copy the pre-training of a
+#              default run beside them instead of pre-training itself.
 #
 #   bash docs/ppl/run_decomposition.sh [--set flat|defaults] [name ...]   (no name: all, in order)
-#   python docs/ppl/decomposition.py runs/decomp [--set defaults]         (the table and curves)
+#   python docs/ppl/decomposition.py runs/decomp | runs/s0 --set defaults   (the table and curves)
 # Run one at a time on a quiet machine.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -59,10 +60,13 @@ flat)
          m_new20 steps8000 lr1e-2 lr1e-1 entity state_map entity+state_map)
   ;;
 defaults)
-  out=${OUT:-runs/decomp_defaults}
+  out=${OUT:-runs/s0}
+  # The study's protocol (2 checkpoints per stage, demos in $out/demos), so that `base` can copy
+  # the pre-training of a default run in $out (PRETRAIN=$out/<run>) and the rows compare with the
+  # study's entries.
   common=("data.lifelong_skills=[place_cube_on_plate,close_drawer,put_mug_in_drawer]" "prompt.modes=[scoped]"
-          eval.checkpoints_per_stage=4 method=ppl ${DATA:+data.root=$DATA})
-  copy="pretrain_from=$out/base"
+          method=ppl)
+  copy="pretrain_from=$out/decomp_base"
   probe=(
     [base]="${PRETRAIN:+pretrain_from=$PRETRAIN}"
     [+state_encoder]="prompt.unfreeze=[state_encoder] $copy"
@@ -84,5 +88,6 @@ names=("$@"); [ ${#names[@]} -eq 0 ] && names=("${order[@]}")
 for name in "${names[@]}"; do
   [ -n "${probe[$name]+x}" ] || { echo "unknown probe $name in set $set_name; valid: ${order[*]}" >&2; exit 2; }
   # shellcheck disable=SC2086
-  MUJOCO_GL=egl $py recipes/ppl_continual.py "${common[@]}" run_dir="$out/$name" ${probe[$name]}
+  run_dir=$out/$name; [ $set_name = defaults ] && run_dir=$out/decomp_$name
+  MUJOCO_GL=egl $py recipes/ppl_continual.py "${common[@]}" run_dir="$run_dir" ${probe[$name]}
 done
