@@ -19,6 +19,8 @@ in a stage: PPL's new components, LoRA's adapter, everything for sequential); th
 ``--obs image_cached`` is the image policy with the frozen encoder's features of the stage's frames
 computed once before the stage (``DemoDataset.cache_image_features``, what the stage loop does
 when a stage trains nothing of the encoder), against ``image``, the encoder run on every batch.
+``--obs image_small`` (and ``image_small_cached``) is the image policy with the stem sized for
+64 px frames (``policy.image_encoder=small``).
 
 ``--roofline`` prints, per method and observation, the floating-point operations of a training
 step's forward and backward pass (counted with ``torch.utils.flop_counter.FlopCounterMode``) split
@@ -34,7 +36,7 @@ collected into a temporary folder first (about a minute).
 Usage::
 
     python benchmarks/bench_train.py [--batch 64] [--repeats 30] [--methods multitask,ppl] [--flow both|auto|always]
-        [--optim for-loop,fused] [--obs state,image,image_cached,entity,flat] [--phase pretrain|stage]
+        [--optim for-loop,fused] [--obs state,image,image_cached,image_small,entity,flat] [--phase pretrain|stage]
         [--demos runs/demos/<tag> --skill grasp_cube] [--roofline]
 """
 
@@ -70,6 +72,8 @@ def _demos(root: str | None, skill: str) -> Path:
 #: ``--obs`` choices: the policy's observation settings.
 OBSERVATIONS = {"state": [], "image": ["policy.use_image=true", "policy.state=proprio"],
                 "image_cached": ["policy.use_image=true", "policy.state=proprio"],
+                "image_small": ["policy.use_image=true", "policy.state=proprio", "policy.image_encoder=small"],
+                "image_small_cached": ["policy.use_image=true", "policy.state=proprio", "policy.image_encoder=small"],
                 "entity": ["policy.state_encoder=entity"], "flat": ["policy.state_encoder=flat"]}
 
 #: ``--roofline`` parts: a label and the strategy's submodules (by attribute path) that make it.
@@ -190,10 +194,10 @@ def _bench(method: str, root: Path, skill: str, batch: int, repeats: int, flow: 
             raise SystemExit(f"--phase stage: method {method} has no lifelong stages")
         strategy.register_skill(skill, 0)
         groups = strategy.setup_stage(1, skill, 0, data=ds)
-    if obs == "image_cached":
+    if obs.endswith("_cached"):
         encoder = strategy.policy.image_encoder
         if phase != "stage" or any(p.requires_grad for p in encoder.parameters()):
-            raise SystemExit(f"--obs image_cached: {method}'s {phase} trains the image encoder; "
+            raise SystemExit(f"--obs {obs}: {method}'s {phase} trains the image encoder; "
                              "only a stage that freezes it (ppl, lora) can cache its features")
         t = time.perf_counter()
         n = ds.cache_image_features(encoder)

@@ -673,6 +673,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "baseline.lora_targets": "attention",
     "env.libero_suite": "libero_goal",  # read only with env.suite=libero, resolved at load
     "env.max_episode_steps": None,
+    "policy.image_encoder": "dp",
 }
 
 

@@ -41,6 +41,10 @@ class DiffusionSettings:
         num_inference_steps: DDIM steps. Defaults to 10.
         prediction_type: ``"epsilon"`` or ``"sample"``
             (:data:`~ppl_rl.modules.actor.PREDICTION_TYPES`). Defaults to ``"epsilon"``.
+        image_encoder: the conv stack of the image encoder
+            (:data:`~ppl_rl.modules.encoders.IMAGE_STEMS`): ``"dp"`` (32/64/64 channels, the first
+            layer at stride 2) or ``"small"`` (32/32/64, the first two at stride 2: a stem sized
+            for 64 px, about 7x fewer FLOPs). Defaults to ``"dp"``.
 
     Example:
         >>> DiffusionSettings(d_model=64).n_heads
@@ -57,3 +61,4 @@ class DiffusionSettings:
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
     prediction_type: str = "epsilon"
+    image_encoder: str = "dp"

@@ -50,7 +50,7 @@ from ppl_rl.keys import (
     TEXT_EMBEDDING,
 )
 from ppl_rl.modules.attention import PROMPT_PLACEMENTS
-from ppl_rl.modules.encoders import EntityStateEncoder, ImageEncoder, StateEncoder, TextProjection
+from ppl_rl.modules.encoders import IMAGE_STEMS, EntityStateEncoder, ImageEncoder, StateEncoder, TextProjection
 from ppl_rl.modules.normalize import Normalizer
 from ppl_rl.modules.transformer import PROMPT_TARGETS, PromptDiT
 from ppl_rl.policy_config import DiffusionSettings
@@ -93,6 +93,7 @@ def check_policy_settings(c: Any, prefix: str = "") -> None:
     check_int(f"{prefix}num_inference_steps", c.num_inference_steps, 1, c.num_train_timesteps,
               f"{prefix}num_train_timesteps={c.num_train_timesteps}")
     check_choice(f"{prefix}prediction_type", c.prediction_type, PREDICTION_TYPES, what="prediction type")
+    check_choice(f"{prefix}image_encoder", c.image_encoder, tuple(IMAGE_STEMS), what="image encoder")
 
 
 @dataclass
@@ -257,7 +258,8 @@ class DiffusionPolicy(nn.Module):
             else EntityStateEncoder(c.state_dim, c.state_entities, c.d_model)
         )
         self.image_encoder = (
-            ImageEncoder(c.d_model, in_channels=c.image_shape[0], n_keypoints=c.n_keypoints)
+            ImageEncoder(c.d_model, in_channels=c.image_shape[0], n_keypoints=c.n_keypoints,
+                         channels=IMAGE_STEMS[c.image_encoder][0], strides=IMAGE_STEMS[c.image_encoder][1])
             if c.image_shape is not None
             else None
         )

@@ -14,7 +14,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["EntityStateEncoder", "ImageEncoder", "SpatialSoftmax", "StateEncoder", "TextProjection"]
+__all__ = ["IMAGE_STEMS", "EntityStateEncoder", "ImageEncoder", "SpatialSoftmax", "StateEncoder", "TextProjection"]
+
+#: Conv stacks of :class:`ImageEncoder` by name: ``(channels, strides)`` of the 3x3 layers.
+#: ``dp``: the width of Diffusion Policy's small encoders, full resolution after the first layer;
+#: ``small``: a stem sized for 64 px frames (16 x 16 feature maps before the keypoints), about 7x
+#: fewer FLOPs per frame (``benchmarks/bench_train.py --roofline``).
+IMAGE_STEMS: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {
+    "dp": ((32, 64, 64), (2, 1, 1)),
+    "small": ((32, 32, 64), (2, 2, 1)),
+}
 
 
 class StateEncoder(nn.Module):
@@ -132,6 +141,7 @@ class ImageEncoder(nn.Module):
         embed_dim: token width ``D``.
         in_channels: image channels. Defaults to 3.
         channels: widths of the conv stack. Defaults to ``(32, 64, 64)``.
+        strides: stride of each conv layer. Defaults to 2 for the first, 1 for the others.
         n_keypoints: spatial-softmax keypoints. Defaults to 32.
         groups: GroupNorm groups. Defaults to 8.
 
@@ -148,13 +158,17 @@ class ImageEncoder(nn.Module):
         channels: tuple[int, ...] = (32, 64, 64),
         n_keypoints: int = 32,
         groups: int = 8,
+        strides: tuple[int, ...] | None = None,
     ) -> None:
         super().__init__()
+        strides = tuple(strides) if strides is not None else (2,) + (1,) * (len(channels) - 1)
+        if len(strides) != len(channels) or min(strides, default=1) < 1:
+            raise ValueError(f"strides must be one integer >= 1 per conv layer {tuple(channels)}, got {strides}")
         layers: list[nn.Module] = []
         prev = in_channels
-        for i, ch in enumerate(channels):
+        for ch, stride in zip(channels, strides):
             layers += [
-                nn.Conv2d(prev, ch, kernel_size=3, stride=2 if i == 0 else 1, padding=1),
+                nn.Conv2d(prev, ch, kernel_size=3, stride=stride, padding=1),
                 nn.GroupNorm(min(groups, ch), ch),
                 nn.Mish(),
             ]

@@ -98,6 +98,28 @@ def test_encoders_shapes():
         StateEncoder(S, 32)(torch.randn(3, S))
 
 
+def test_the_small_image_stem_reads_16_by_16_maps_with_fewer_flops():
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from ppl_rl.modules.encoders import IMAGE_STEMS
+
+    frames = torch.randint(0, 255, (2, 2, 3, 64, 64), dtype=torch.uint8)
+    flops = {}
+    for name, (channels, strides) in IMAGE_STEMS.items():
+        enc = ImageEncoder(32, channels=channels, strides=strides)
+        assert enc.conv(frames.flatten(0, 1).float()).shape[-2:] == ((32, 32) if name == "dp" else (16, 16))
+        with FlopCounterMode(display=False) as counter:
+            assert enc(frames).shape == (2, 2, 32)
+        flops[name] = counter.get_total_flops()
+    assert flops["dp"] > 5 * flops["small"]
+    policy = _policy(image_shape=(3, 64, 64), image_encoder="small")
+    assert [m.stride for m in policy.image_encoder.conv if isinstance(m, torch.nn.Conv2d)][:3] == [(2, 2), (2, 2), (1, 1)]
+    with pytest.raises(ValueError, match="image_encoder"):
+        _policy(image_shape=(3, 64, 64), image_encoder="resnet")
+    with pytest.raises(ValueError, match="strides"):
+        ImageEncoder(32, channels=(8, 8), strides=(2,))
+
+
 # ---------------------------------------------------------------- policy
 def test_config_validation():
     with pytest.raises(ValueError, match="n_action_steps"):
