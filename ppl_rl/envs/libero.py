@@ -81,9 +81,16 @@ N_FIXED_STATES = 50
 HORIZON = 600
 #: No-op steps after a reset (LIBERO's evaluation: ``for _ in range(5): env.step(dummy)``).
 SETTLE_STEPS = 5
-#: Default split of each suite: the first tasks in LIBERO's order pre-train, the rest are learned
-#: one after the other. Provisional until the scripted experts say which tasks can be collected.
-_N_PRETRAIN = {"libero_goal": 6, "libero_object": 6, "libero_spatial": 6, "libero_10": 6}
+#: Default split of LIBERO-GOAL: the tasks whose scripted experts succeed on at least 0.9 of
+#: LIBERO's 50 fixed initial states (``python -m ppl_rl.envs.check_experts --suite libero_goal
+#: --episodes 50``; :mod:`ppl_rl.envs.libero_expert`), three to pre-train and two learned one after
+#: the other (each list in LIBERO's task order). Its other tasks have the stage ``other``: selectable with ``data.pretrain_skills`` /
+#: ``data.lifelong_skills`` for runs on LIBERO's own datasets.
+LIBERO_GOAL_SPLIT = (["put_the_bowl_on_top_of_the_cabinet", "put_the_cream_cheese_in_the_bowl", "put_the_bowl_on_the_plate"],
+                     ["put_the_bowl_on_the_stove", "put_the_wine_bottle_on_top_of_the_cabinet"])
+#: Default split of the other suites (no experts): the first tasks in LIBERO's order pre-train, the
+#: rest are learned one after the other.
+_N_PRETRAIN = {"libero_object": 6, "libero_spatial": 6, "libero_10": 6}
 
 
 _WARM = LIGHT_PRESETS["warm"].as_array()
@@ -117,14 +124,22 @@ def _benchmark(name: str):
 def libero_skills(name: str) -> list[SkillSpec]:
     """Every task of LIBERO benchmark ``name`` as a skill, in LIBERO's order.
 
-    The first tasks (:data:`_N_PRETRAIN`) have the stage ``pretrain``, the others ``lifelong``.
+    LIBERO-GOAL's split is :data:`LIBERO_GOAL_SPLIT` (its other tasks: stage ``other``); elsewhere
+    the first tasks (:data:`_N_PRETRAIN`) have the stage ``pretrain``, the others ``lifelong``.
     """
     if name not in LIBERO_SUITES:
         raise KeyError(f"Unknown LIBERO suite {name!r}; valid: {list(LIBERO_SUITES)}")
     bench = _benchmark(name)
-    n_pre = _N_PRETRAIN[name]
-    return [SkillSpec(t.name, t.language, HORIZON, "pretrain" if i < n_pre else "lifelong", ())
-            for i, t in enumerate(bench.get_task(i) for i in range(bench.n_tasks))]
+    tasks = [bench.get_task(i) for i in range(bench.n_tasks)]
+
+    def stage(i: int, task) -> str:
+        if name == "libero_goal":
+            pre, life = LIBERO_GOAL_SPLIT
+            return "pretrain" if task.name in pre else "lifelong" if task.name in life else "other"
+        return "pretrain" if i < _N_PRETRAIN[name] else "lifelong"
+
+    # In LIBERO's order: a skill's index is its LIBERO task index.
+    return [SkillSpec(t.name, t.language, HORIZON, stage(i, t), ()) for i, t in enumerate(tasks)]
 
 
 def quat2axisangle(quat: np.ndarray) -> np.ndarray:
@@ -375,13 +390,28 @@ class LiberoEnv(SkillEnv):
         self.libero = None
 
 
-def _no_expert(env, seed: int = 0, noise: float = 0.1):
-    # Measured: with the gripper pointing down (orientation held), the Panda's grip site stops at
-    # z = 1.095 m above the middle drawer's handle (1.015 m), out of reach; a finger pushed
-    # across the stove knob's fin does not turn it. Experts need orientation control first.
-    raise NotImplementedError(
-        f"no scripted expert for LIBERO's {env.skill.name!r} (none of LIBERO's tasks has one yet); "
-        f"train on LIBERO's own datasets (recipes/import_hdf5.py, see README) instead of collecting demos")
+def _has_expert(suite_name: str, skill: str) -> bool:
+    from ppl_rl.envs.libero_expert import SCRIPTS
+
+    # The scripts read LIBERO-GOAL's scene (its objects and fixtures by name).
+    return suite_name == "libero_goal" and skill in SCRIPTS
+
+
+def _expert(env, seed: int = 0, noise: float = 0.1):
+    # Measured for the tasks left without one: with the gripper pointing down (orientation held),
+    # the Panda's grip site stops at z = 1.095 m above the middle drawer's handle (1.015 m), out of
+    # reach; a finger pushed across the stove knob's fin does not turn it; the closed fingers
+    # pushing the plate's rim do not carry it to the stove's front (0 of 4 episodes).
+    from ppl_rl.envs.libero_expert import LiberoExpert
+
+    base = env
+    while not isinstance(base, LiberoEnv) and hasattr(base, "base_env"):
+        base = base.base_env
+    if isinstance(base, LiberoEnv) and not _has_expert(base.suite_name, base.skill.name):
+        raise NotImplementedError(
+            f"no scripted expert for LIBERO's {base.skill.name!r} in {base.suite_name}; train on LIBERO's own "
+            "datasets (recipes/import_hdf5.py, see README) instead of collecting demos")
+    return LiberoExpert(env, seed=seed, noise=noise)
 
 
 def _batch_env(skill: SkillSpec, n_envs: int, *, render: bool = True, seed: int | None = None,
@@ -394,8 +424,8 @@ def _batch_env(skill: SkillSpec, n_envs: int, *, render: bool = True, seed: int 
 
 
 def _entry(name: str) -> SuiteEntry:
-    return SuiteEntry(name, partial(libero_skills, name), make_env=LiberoEnv, make_expert=_no_expert,
-                      make_batch_env=_batch_env, has_expert=lambda skill: False,
+    return SuiteEntry(name, partial(libero_skills, name), make_env=LiberoEnv, make_expert=_expert,
+                      make_batch_env=_batch_env, has_expert=partial(_has_expert, name),
                       proprio_dims=tuple(range(PROPRIO_DIM)), missing=libero_missing, action_dim=ACTION_DIM,
                       fixed_initial_states=N_FIXED_STATES)
 

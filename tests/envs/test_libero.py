@@ -82,7 +82,14 @@ def test_tasks_are_libero_goals_tasks_with_its_language_and_horizon(suite):
     assert suite.skill(TASK).instruction == "turn on the stove"
     assert {suite.skill(n).horizon for n in suite.skill_names} == {HORIZON}
     assert suite.proprio_dims == tuple(range(8))
-    assert len(suite.pretrain_skills) + len(suite.lifelong_skills) == 10
+    # The default split: the tasks with a scripted expert, each in LIBERO's task order.
+    from ppl_rl.envs.libero import LIBERO_GOAL_SPLIT
+    from ppl_rl.envs.libero_expert import SCRIPTS
+
+    assert (suite.pretrain_skills, suite.lifelong_skills) == tuple(LIBERO_GOAL_SPLIT)
+    assert set(suite.pretrain_skills + suite.lifelong_skills) <= set(SCRIPTS)
+    assert [suite.skill(n).stage for n in suite.skill_names].count("other") == 5
+    assert [suite.skill(n).index for n in suite.skill_names] == list(range(10))
 
 
 def test_seed_s_below_50_is_libero_fixed_state_s(env):
@@ -182,6 +189,37 @@ def test_collecting_demos_on_libero_is_refused_in_one_line(tmp_path, libero, cap
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and err.count("\n") == 1 and "has no scripted expert" in err
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["put_the_bowl_on_the_plate", "put_the_cream_cheese_in_the_bowl"])
+def test_scripted_experts_succeed_from_libero_fixed_states(libero, task):
+    # Two of LIBERO's fixed initial states, with the experts' action noise; the full figures (50
+    # states per task) are check_experts' (README).
+    from ppl_rl.envs import make_expert
+
+    env = make_env(suite="libero_goal", skill=task, render=False, seed=0)
+    try:
+        expert = make_expert(env, seed=0, noise=0.1)
+        for _ in range(2):
+            td = env.rollout(300, policy=expert, break_when_any_done=True)
+            assert bool(td["next", keys.SUCCESS].any()), task
+            assert td[keys.EXPERT_ACTION].shape[-1] == 7 and (td[keys.ACTION].abs() <= 1).all()
+    finally:
+        env.close()
+
+
+def test_tasks_without_a_script_have_no_expert(libero, suite):
+    from ppl_rl.envs import make_expert, suite_entry
+
+    assert not suite_entry("libero_goal").has_expert(TASK)
+    assert not suite_entry("libero_10").has_expert("put_the_bowl_on_the_plate")  # another scene
+    env = make_env(suite="libero_goal", skill=TASK, render=False, seed=0)
+    try:
+        with pytest.raises(NotImplementedError, match="no scripted expert for LIBERO's 'turn_on_the_stove'"):
+            make_expert(env)
+    finally:
+        env.close()
 
 
 # --- LIBERO's files and the env agree ------------------------------------------------------------
