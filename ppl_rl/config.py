@@ -308,8 +308,8 @@ class Config:
 #: in :data:`PROFILE_OVERRIDES`); a suite not listed keeps its own split.
 SMOKE_SKILLS: dict[str, tuple[list[str], list[str]]] = {
     "metaworld": (["reach-v3", "push-v3"], ["button-press-topdown-v3", "door-open-v3"]),
-    "libero_goal": (["open_the_middle_drawer_of_the_cabinet", "turn_on_the_stove"],
-                    ["put_the_bowl_on_the_plate", "push_the_plate_to_the_front_of_the_stove"]),
+    "libero_goal": (["put_the_cream_cheese_in_the_bowl", "put_the_bowl_on_the_plate"],
+                    ["put_the_bowl_on_the_stove", "put_the_bowl_on_top_of_the_cabinet"]),
 }
 #: The ``smoke`` profile's episode cap per suite (LIBERO's 600-step horizon, cut for a smoke run).
 SMOKE_MAX_EPISODE_STEPS: dict[str, int] = {"libero_goal": 30}

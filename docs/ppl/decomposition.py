@@ -1,5 +1,6 @@
 """The plasticity decomposition table and curves (docs/PPL.md, section 5) from the run folders of
-``docs/ppl/run_decomposition.sh``.
+``docs/ppl/run_decomposition.sh`` (``<root>/<probe>``, or ``<root>/decomp_<probe>`` for the set on
+today's defaults).
 
     python docs/ppl/decomposition.py runs/decomp [--out docs/ppl/decomposition.md] [--figure docs/ppl/decomposition.png]
     python docs/ppl/decomposition.py docs/results/decomp      (the same from the committed raw files)
@@ -34,7 +35,8 @@ SKILLS, ORDER = SETS["flat"]
 def load(run: Path) -> dict | None:
     """A probe's results: ``<root>/<probe>/results.json`` (a run folder) or ``<root>/<probe>.json``
     (the raw files committed under docs/results/decomp)."""
-    for path in (run / "results.json", run.with_name(run.name + ".json")):
+    for path in (run / "results.json", run.with_name(f"decomp_{run.name}") / "results.json",
+                 run.with_name(run.name + ".json")):
         if path.exists():
             return json.loads(path.read_text())
     return None
@@ -72,10 +74,10 @@ def row(name: str, r: dict) -> str:
 
 
 def table(root: Path) -> str:
-    lines = ["| probe | pre-training | trained per stage | " + " | ".join(f"{s} (4 checkpoints)" for s in SKILLS)
+    lines = ["| probe | pre-training | trained per stage | " + " | ".join(f"{s} (checkpoints)" for s in SKILLS)
              + " | FWT | FWT test | BWT | BWT pre-training | command |",
              "|---|---:|---:|" + "---|" * len(SKILLS) + "---:|---:|---:|---:|---|"]
-    names = [n for n in ORDER if (root / n).exists() or (root / f"{n}.json").exists()]
+    names = [n for n in ORDER if any((root / f).exists() for f in (n, f"decomp_{n}", f"{n}.json"))]
     for name in names:
         r = load(root / name)
         lines.append(row(name, r) if r else f"| {name} | (not finished) |")

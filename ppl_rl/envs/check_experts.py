@@ -65,7 +65,8 @@ def check_skill(suite: str, skill: str, episodes: int, noise: float, render: boo
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--suite", default="tabletop")
+    parser.add_argument("--suite", default="tabletop", help="a suite, or libero (then --libero-suite)")
+    parser.add_argument("--libero-suite", default="libero_goal", help="the LIBERO benchmark of --suite libero")
     parser.add_argument("--skills", nargs="*", default=None, help="default: the suite's split")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--noise", type=float, default=0.1)
@@ -77,15 +78,23 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from ppl_rl.envs import get_suite, suite_entry
+    from ppl_rl.errors import ConfigError
 
     torch.set_num_threads(1)
     try:
+        if args.suite == "libero":  # as env.suite=libero: the benchmark env.libero_suite names
+            from ppl_rl.config import resolve_suite
+
+            args.suite = resolve_suite(argparse.Namespace(suite="libero", libero_suite=args.libero_suite), "--")
         suite = get_suite(args.suite)
         names = args.skills or [*suite.pretrain_skills, *suite.lifelong_skills]
         for name in names:
             suite.skill(name)
     except (KeyError, ModuleNotFoundError) as err:  # their messages say what is valid / what to install
         print(f"error: {err.args[0]}", file=sys.stderr)
+        return 2
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
         return 2
     has_expert = suite_entry(args.suite).has_expert
     without = [n for n in names if has_expert is not None and not has_expert(n)]

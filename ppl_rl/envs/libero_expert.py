@@ -142,7 +142,8 @@ def _bottle_grasp(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 def _bottle_cabinet(env) -> list[Waypoint]:
     top = _site(env, "wooden_cabinet_1_top_side")
     return _pick_place(env, "wine_bottle_1", _bottle_grasp,
-                       lambda lo, hi: np.array([top[0], top[1], top[2] + 0.06 + 0.01]), carry=0.06)
+                       # released 3 cm above the top: lower, it strikes the top's edge and tips over
+                       lambda lo, hi: np.array([top[0], top[1], top[2] + 0.06 + 0.03]), carry=0.06)
 
 
 def _push_plate(env) -> list[Waypoint]:
