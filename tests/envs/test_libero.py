@@ -209,6 +209,18 @@ def test_scripted_experts_succeed_from_libero_fixed_states(libero, task):
         env.close()
 
 
+@pytest.mark.slow
+def test_collect_demos_writes_a_libero_demo_folder(tmp_path, libero):
+    from ppl_rl.data import collect_demos
+    from ppl_rl.data.dataset import DemoDataset
+
+    summary = collect_demos("libero_goal", ["put_the_cream_cheese_in_the_bowl"], episodes=1, image_size=32,
+                            seed=0, out=tmp_path, progress=False)
+    assert summary["put_the_cream_cheese_in_the_bowl"].n_episodes == 1
+    ds = DemoDataset(tmp_path, "put_the_cream_cheese_in_the_bowl", suite="libero_goal", with_flow=True)
+    assert ds.action_dim == 7 and ds.state_dim == 8 + 7 * 4 + 4
+
+
 def test_tasks_without_a_script_have_no_expert(libero, suite):
     from ppl_rl.envs import make_expert, suite_entry
 
