@@ -41,3 +41,24 @@ def pytest_collection_modifyitems(config, items):
         names = item.fixturenames
         group = next((g for f, g in _RUN_FIXTURES.items() if f in names), None)
         item.add_marker(pytest.mark.xdist_group(group or item.nodeid.split("::")[0]))
+
+
+@pytest.fixture
+def recipe_main(monkeypatch):
+    """``recipe_main(name)``: the ``main`` of ``recipes/<name>.py``, imported as the recipes import
+    each other (``recipes/`` on the path, the module registered for the test only)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    recipes = Path(__file__).resolve().parents[1] / "recipes"
+
+    def load(name: str):
+        monkeypatch.syspath_prepend(str(recipes))
+        spec = importlib.util.spec_from_file_location(f"{name}_recipe", recipes / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        monkeypatch.setitem(sys.modules, spec.name, module)
+        spec.loader.exec_module(module)
+        return module.main
+
+    return load

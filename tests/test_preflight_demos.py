@@ -7,8 +7,6 @@ naming both shapes, exit status 2, before the run folder exists.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
@@ -22,7 +20,6 @@ from ppl_rl.envs.sim import STATE_DIM
 from ppl_rl.keys import ACTION, FLOW, IMAGE, STATE
 from ppl_rl.preflight import check_demos
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 SMOKE = ["profile=smoke", "text_encoder=tiny-clip"]
 
 
@@ -35,15 +32,6 @@ def _write(root: Path, skill: str, state: int = STATE_DIM, action: int = 4, imag
                 ep.update({IMAGE: torch.zeros(5, 3, size, size, dtype=torch.uint8), FLOW: torch.zeros(5, 2, size, size)})
             w.add_episode(TensorDict(ep, [5]), skill_id=0)
         w.finalize({"skill": skill})
-
-
-def _main(name: str, monkeypatch):
-    monkeypatch.syspath_prepend(str(RECIPES))
-    spec = importlib.util.spec_from_file_location(f"{name}_recipe", RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, module)
-    spec.loader.exec_module(module)
-    return module.main
 
 
 CASES = {
@@ -59,7 +47,7 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", list(CASES))
-def test_demos_of_another_layout_are_refused_before_the_run_folder_exists(tmp_path, monkeypatch, capsys, case):
+def test_demos_of_another_layout_are_refused_before_the_run_folder_exists(tmp_path, recipe_main, capsys, case):
     folder, extra, words = CASES[case]
     _write(tmp_path / "demos", "grasp_cube", **folder)
     run_dir = tmp_path / "run"
@@ -67,7 +55,7 @@ def test_demos_of_another_layout_are_refused_before_the_run_folder_exists(tmp_pa
     with pytest.raises(ConfigError, match=words):
         check_demos(load_config(args))
     with pytest.raises(SystemExit) as exit_:
-        run_cli(_main("ppl_continual", monkeypatch), args)
+        run_cli(recipe_main("ppl_continual"), args)
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err
     assert not run_dir.exists()

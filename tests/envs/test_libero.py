@@ -7,10 +7,8 @@ config-validation tests run everywhere; where LIBERO is installed they hide it f
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,17 +20,6 @@ from ppl_rl.envs import get_suite, list_suites, make_env, suite_unavailable
 from ppl_rl.evaluation.evaluate import FIXED_STATES_SEED, episode_seeds
 
 TASK = "turn_on_the_stove"
-
-
-def _recipe_main(name: str, monkeypatch):
-    """``main`` of ``recipes/<name>.py``, imported as the recipes import each other."""
-    recipes = Path(__file__).resolve().parents[2] / "recipes"
-    monkeypatch.syspath_prepend(str(recipes))
-    spec = importlib.util.spec_from_file_location(f"{name}_recipe", recipes / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, module)
-    spec.loader.exec_module(module)
-    return module.main
 
 
 @pytest.fixture(scope="module")
@@ -181,11 +168,11 @@ def test_a_run_on_demos_of_another_action_layout_stops_at_start(tmp_path, libero
         load_config(["profile=smoke", "env.suite=libero", "policy.state_bounds=data_or_env"])
 
 
-def test_collecting_demos_on_libero_is_refused_in_one_line(tmp_path, libero, capsys, monkeypatch):
+def test_collecting_demos_on_libero_is_refused_in_one_line(tmp_path, libero, capsys, recipe_main):
     from ppl_rl.cli import run_cli
 
     with pytest.raises(SystemExit) as exit_:
-        run_cli(_recipe_main("collect_demos", monkeypatch), ["suite=libero_goal", f"skills=[{TASK}]", "episodes=2", f"out={tmp_path}"])
+        run_cli(recipe_main("collect_demos"), ["suite=libero_goal", f"skills=[{TASK}]", "episodes=2", f"out={tmp_path}"])
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and err.count("\n") == 1 and "has no scripted expert" in err
     assert not any(tmp_path.iterdir())
@@ -335,7 +322,7 @@ def test_a_libero_file_imported_gives_the_env_features_step_for_step(tmp_path, l
 
 
 @pytest.mark.slow
-def test_the_smoke_run_trains_on_imported_libero_files_and_scores_on_the_fixed_states(tmp_path, libero, monkeypatch):
+def test_the_smoke_run_trains_on_imported_libero_files_and_scores_on_the_fixed_states(tmp_path, libero, recipe_main):
     # LIBERO's datasets are hub downloads: files of LIBERO's layout, made as in the test above, stand in.
     from ppl_rl.cli import run_cli
     from ppl_rl.config import SMOKE_SKILLS
@@ -350,7 +337,7 @@ def test_the_smoke_run_trains_on_imported_libero_files_and_scores_on_the_fixed_s
                     image_key="agentview_rgb", progress=False)
     run_dir = tmp_path / "run"
     with pytest.raises(SystemExit) as exit_:
-        run_cli(_recipe_main("ppl_continual", monkeypatch), ["profile=smoke", "env.suite=libero", "policy.state=proprio",
+        run_cli(recipe_main("ppl_continual"), ["profile=smoke", "env.suite=libero", "policy.state=proprio",
                                                        "method=ppl", f"data.root={tmp_path / 'demos'}",
                                                        f"run_dir={run_dir}"])
     assert exit_.value.code == 0
