@@ -36,25 +36,6 @@ MAX_WAYPOINT_STEPS = 80
 Waypoint = tuple[np.ndarray, float, float | None]
 
 
-def _quat_xyzw_to_mat(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def _axis_angle(r: np.ndarray) -> np.ndarray:
-    """The rotation vector of a rotation matrix."""
-    cos = np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)
-    angle = np.arccos(cos)
-    if angle < 1e-6:
-        return np.zeros(3)
-    v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    return v / (2 * np.sin(angle)) * angle
-
-
 def _bounds(env, obj: str) -> tuple[np.ndarray, np.ndarray]:
     """World-frame bounding box (min, max) of an object's collision geoms."""
     inner = env.libero.env
@@ -146,21 +127,6 @@ def _bottle_cabinet(env) -> list[Waypoint]:
                        lambda lo, hi: np.array([top[0], top[1], top[2] + 0.06 + 0.03]), carry=0.06)
 
 
-def _push_plate(env) -> list[Waypoint]:
-    """Pushes the plate with the closed fingers until its centre is on the stove's front region."""
-    lo, hi = _bounds(env, "plate_1")
-    centre = (lo + hi) / 2
-    goal = _site(env, "main_table_stove_front_region")
-    step = goal[:2] - centre[:2]
-    u = step / np.linalg.norm(step)
-    radius = (hi[0] - lo[0]) / 2
-    z = lo[2] + 0.02  # the fingertips (about 1.2 cm below the grip site) against the plate's rim
-    start = np.array([*(centre[:2] - u * (radius + 0.04)), z])
-    end = np.array([*(goal[:2] - u * (radius - 0.005)), z])
-    above = start + [0, 0, 0.12]
-    return [(above, 1.0, 0.015), (start, 1.0, 0.008), (end, 1.0, 0.008), (end + [0, 0, 0.1], 1.0, 0.03)]
-
-
 #: Tasks with a scripted expert: name -> waypoints of an episode, from the env at its start.
 SCRIPTS: dict[str, Callable] = {
     "put_the_bowl_on_the_plate": _bowl_plate,
@@ -168,7 +134,6 @@ SCRIPTS: dict[str, Callable] = {
     "put_the_cream_cheese_in_the_bowl": _cheese_bowl,
     "put_the_bowl_on_top_of_the_cabinet": _bowl_cabinet,
     "put_the_wine_bottle_on_top_of_the_cabinet": _bottle_cabinet,
-    "push_the_plate_to_the_front_of_the_stove": _push_plate,
 }
 
 
@@ -187,8 +152,11 @@ class LiberoExpert:
     """
 
     def __init__(self, env, seed: int = 0, noise: float = 0.1) -> None:
-        from ppl_rl.envs.libero import LiberoEnv
+        from ppl_rl.envs.libero import LiberoEnv, quat2axisangle
 
+        import robosuite.utils.transform_utils as transforms  # LIBERO's quaternion helpers (x, y, z, w)
+
+        self._quat2mat, self._mat2quat, self._axisangle = transforms.quat2mat, transforms.mat2quat, quat2axisangle
         given = env
         while not isinstance(env, LiberoEnv) and hasattr(env, "base_env"):
             env = env.base_env
@@ -206,12 +174,13 @@ class LiberoExpert:
         self.clean_action = np.zeros(7, dtype=np.float32)
 
     def _start(self) -> None:
+
         env = self.env
         self._episode = (env.seed_value, env.episode_index)
         self._rng = np.random.default_rng([self.seed, env.seed_value & 0xFFFFFFFF, max(env.episode_index, 0)])
         self._waypoints = self.script(env)
         self._index, self._steps = 0, 0
-        self._orientation = _quat_xyzw_to_mat(env._obs["robot0_eef_quat"])
+        self._orientation = self._quat2mat(env._obs["robot0_eef_quat"])
 
     def act(self) -> np.ndarray:
         """The next action, float32 ``[7]`` (noisy; see :attr:`clean_action`)."""
@@ -230,8 +199,9 @@ class LiberoExpert:
         self._steps += 1
         action = np.zeros(7)
         action[:3] = np.clip((target - pos) * POS_GAIN, -1.0, 1.0)
-        current = _quat_xyzw_to_mat(env._obs["robot0_eef_quat"])
-        action[3:6] = np.clip(_axis_angle(self._orientation @ current.T) / 0.5 * ORI_GAIN, -1.0, 1.0)
+        current = self._quat2mat(env._obs["robot0_eef_quat"])
+        error = self._axisangle(self._mat2quat(self._orientation @ current.T))  # the rotation still to make
+        action[3:6] = np.clip(error / 0.5 * ORI_GAIN, -1.0, 1.0)
         action[6] = grip
         self.clean_action = action.astype(np.float32)
         if self.noise > 0:

@@ -212,6 +212,7 @@ def test_tasks_without_a_script_have_no_expert(libero, suite):
     from ppl_rl.envs import make_expert, suite_entry
 
     assert not suite_entry("libero_goal").has_expert(TASK)
+    assert not suite_entry("libero_goal").has_expert("push_the_plate_to_the_front_of_the_stove")  # measured 0 of 4
     assert not suite_entry("libero_10").has_expert("put_the_bowl_on_the_plate")  # another scene
     env = make_env(suite="libero_goal", skill=TASK, render=False, seed=0)
     try:
