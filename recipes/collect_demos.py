@@ -6,6 +6,7 @@ Usage (``key=value`` overrides, OmegaConf syntax)::
     python recipes/collect_demos.py skills=pretrain episodes=100
     python recipes/collect_demos.py skills=[grasp_cube,open_drawer] episodes=5 image_size=32 out=/tmp/demos
     python recipes/collect_demos.py skills=lifelong episodes=50 overwrite=true
+    python recipes/collect_demos.py suite=libero_goal skills=pretrain episodes=50 images=false
 
 Each skill lands in ``<out>/<suite>/<skill>/`` (``meta.json`` + ``storage/``); a per-skill summary
 is printed at the end. ``suite``, ``image_size``, ``lighting``, ``seed`` and ``flow_backend`` are a
@@ -47,6 +48,9 @@ class CollectConfig(EnvConfig):
     max_attempts_factor: float = 3.0
     progress: bool = True
     threads: int = 1
+    #: render and store images and flow; false: state-only folders (the env does not render), for
+    #: policies that read neither (``policy.use_image=false``, ``method=ppl_text``)
+    images: bool = True
 
 
 def validate(cfg: CollectConfig, skills: str | list[str]) -> None:
@@ -111,6 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
         flow_backend=cfg.flow_backend,
         max_attempts_factor=cfg.max_attempts_factor,
         progress=cfg.progress,
+        images=cfg.images,
     )
     print(f"{'skill':<24}{'episodes':>9}{'steps':>8}{'attempts':>9}{'success':>9}{'seconds':>9}")
     for s in summaries.values():

@@ -107,6 +107,7 @@ def collect_demos(
     max_attempts_factor: float = 3.0,
     expert_noise: float | None = None,
     progress: bool = True,
+    images: bool = True,
 ) -> dict[str, CollectionSummary]:
     """Run the scripted expert of every skill and store its successful episodes.
 
@@ -129,6 +130,10 @@ def collect_demos(
         max_attempts_factor: give up on a skill after ``ceil(episodes * factor)`` attempts.
         expert_noise: passed to ``make_expert`` as ``noise`` when given (else its default).
         progress: show a tqdm bar per skill.
+        images: render the camera and store the images and their flow (default). ``False``: the env
+            does not render and the folders are state-only (state, actions, skill ids), for policies
+            that read neither (``policy.use_image=false`` and a text-only prompt query, e.g.
+            ``method=ppl_text``); where rendering is slow (LIBERO in software) they cost a fraction.
 
     Returns:
         ``{skill: CollectionSummary}``.
@@ -152,7 +157,7 @@ def collect_demos(
     for name in names:
         spec = suite_obj.skill(name)
         t0 = time.perf_counter()
-        env = make_env(suite=suite, skill=name, image_size=image_size, lighting=lighting, render=True)
+        env = make_env(suite=suite, skill=name, image_size=image_size, lighting=lighting, render=bool(images))
         max_attempts = int(np.ceil(episodes * max_attempts_factor))
         seeds = demo_episode_seeds(seed, spec.index, max_attempts)
         path = skill_dir(out, suite, name)
@@ -169,10 +174,11 @@ def collect_demos(
                 if not bool(td.get(("next", SUCCESS)).any()):
                     bar.set_postfix(failed=attempts - writer.n_episodes)
                     continue
-                images = td.get(IMAGE)
                 episode = td.select(STATE, ACTION, EXPERT_ACTION, SKILL_ID, strict=False).clone()
-                episode.set(IMAGE, images)
-                episode.set(FLOW, flow_of_episode(images, flow_backend))
+                if images:
+                    frames = td.get(IMAGE)
+                    episode.set(IMAGE, frames)
+                    episode.set(FLOW, flow_of_episode(frames, flow_backend))
                 writer.add_episode(episode, skill_id=spec.index)
                 kept_seeds.append(ep_seed)
                 bar.update(1)
@@ -196,8 +202,9 @@ def collect_demos(
                         "horizon": int(spec.horizon),
                         "state_dim": int(env.state_dim),
                         "action_dim": int(env.action_dim),
-                        "flow_backend": flow_backend,
-                        "flow_dtype": "float16",
+                        "images": bool(images),
+                        "flow_backend": flow_backend if images else None,
+                        "flow_dtype": "float16" if images else None,
                     },
                     "seed": int(seed),
                     "attempts": attempts,

@@ -42,6 +42,20 @@ def test_collect_writes_a_complete_folder(tmp_path):
     assert b[STATE_HISTORY].shape == (8, 2, data[STATE].shape[-1]) and b[ACTION].shape == (8, 16, 4)
 
 
+def test_state_only_collection_has_the_same_states_and_actions_and_no_frames(tmp_path):
+    # images=False: the env does not render; the states and actions are those of the rendered
+    # collection (rendering changes nothing the expert or the simulator sees).
+    _collect(tmp_path / "img")
+    _collect(tmp_path / "state", images=False)
+    (img, _), (state, meta) = (open_demo_folder(skill_dir(tmp_path / x, "tabletop", SKILL)) for x in ("img", "state"))
+    assert IMAGE not in state.keys() and FLOW not in state.keys() and meta["env"]["images"] is False
+    assert torch.equal(state[STATE], img[STATE]) and torch.equal(state[ACTION], img[ACTION])
+    ds = DemoDataset(tmp_path / "state", SKILL, n_obs_steps=2, horizon=16, seed=0, with_flow=False)
+    assert ds.sample(4)[ACTION].shape == (4, 16, 4)
+    with pytest.raises(Exception, match="state-only"):
+        DemoDataset(tmp_path / "state", SKILL, n_obs_steps=2, horizon=16, seed=0, with_flow=True)
+
+
 def test_same_seed_bit_identical_other_seed_differs(tmp_path):
     a = _collect(tmp_path / "a")
     b = _collect(tmp_path / "b")

@@ -26,21 +26,22 @@ ROOT = Path(__file__).resolve().parents[2]
 
 #: The fast configuration: the smoke model and budget scale, on the skills it learns in seconds
 #: (press_button, close_drawer: fixed or nearly fixed targets) at a higher backbone learning rate,
-#: with more steps and evaluation episodes. Measured on this 2-core CPU under load from other jobs
-#: (seed 0; successes out of 8 episodes; ``time .venv/bin/python recipes/ppl_continual.py <FAST>
-#: method=<m> run_dir=...`` with the demos collected, 8 + 6 episodes per skill):
+#: with more steps, checkpoints and evaluation episodes. Measured with one torch thread (as the
+#: tests run it; seed 0; successes out of 8 episodes per checkpoint; ``runs/fastprobe``-style: each
+#: method's fast run with the demos collected, 8 + 6 episodes per skill):
 #:
-#: ====== ==================================  ==========================  ==========================  ======
-#: method pre-training press_button/close      FWT push_pot_handle (seg)   FWT open_drawer (seg)       wall
-#: ====== ==================================  ==========================  ==========================  ======
-#: lora   0 / 8, 1 / 8 (backbone, shared/er)   1, 2 (best segment 1)       0, 0                        22 s
-#: er     (copied from lora: pretrain_from)    0, 1 (best segment 1)       0, 0                        11 s
-#: ppl    0 / 8, 1 / 8 (scoped)                0, 1 (best segment 1)       0, 0                        30 s
-#: ====== ==================================  ==========================  ==========================  ======
+#: ====== ==================================  ==============================  ==============
+#: method pre-training close/press             FWT push_pot_handle (seg)       FWT open_drawer
+#: ====== ==================================  ==============================  ==============
+#: lora   3 / 8, 0 / 8 (backbone, shared/er)   0, 0, 0                         0, 0, 0
+#: er     (copied from lora: pretrain_from)    0, 0, 3 (best segment 2)        0, 0, 0
+#: ppl    2 / 8, 1 / 8 (scoped)                2, 4, 3 (best segment 1)        0, 0, 0
+#: ====== ==================================  ==============================  ==============
 #:
-#: The earlier 600 pre-training and 200 lifelong steps gave more successes (lora 3 / 8 in
-#: pre-training) at twice the training steps; 400 and 100 at 6 episodes kept the first FWT
-#: checkpoint in every stage (nothing for a wrong resume of ``best_segment`` to change).
+#: 100 lifelong steps in 2 checkpoints kept the first checkpoint in every stage of the three runs
+#: (ppl 1, 1 on push_pot_handle, the others 0): nothing for a wrong resume of ``best_segment`` to
+#: change, and a margin of one episode had kept it informative before. 200 steps in 2 checkpoints
+#: left ppl at 3, 3 (er 0, 3). With 3 checkpoints two of the runs keep a later one.
 #: ``test_resume.test_fast_config_is_informative`` checks that these runs stay informative.
 FAST = [
     "profile=smoke",
@@ -50,11 +51,11 @@ FAST = [
     "data.lifelong_episodes=6",
     "train.batch_size=16",
     "train.pretrain_steps=300",
-    "train.lifelong_steps=100",
+    "train.lifelong_steps=200",
     "train.lr_backbone=3e-3",
     "train.warmup_steps=20",
     "eval.episodes=8",
-    "eval.checkpoints_per_stage=2",
+    "eval.checkpoints_per_stage=3",
     "text_encoder=tiny-clip",
 ]
 #: Methods whose fast runs copy the pre-training of another's (same pre-training family): it

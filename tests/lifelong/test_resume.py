@@ -113,7 +113,8 @@ def test_er_stopped_between_two_stages_resumes_identically(fast):
     # its replay buffers (used in stage 1 too) must sample as in the uninterrupted run.
     src, uninterrupted = fast.run("er")
     dst = fast.root / "er_stopped_after_stage1"
-    _stopped_after(src, dst, ["demos", "pretrain/eval", "pretrain/train", "stage1/seg0", "stage1/seg1", "stage1/train"],
+    segments = [f"stage1/seg{k}" for k in range(fast.config("er").eval.checkpoints_per_stage)]
+    _stopped_after(src, dst, ["demos", "pretrain/eval", "pretrain/train", *segments, "stage1/train"],
                    later_phases=("stage2",))
     resumed = LifelongExperiment(load_config(fast.args("er", dst)), progress=False).run_all()
     a, b = fast.comparable(resumed), fast.comparable(uninterrupted)
