@@ -19,6 +19,19 @@ METAWORLD_ENTITIES: tuple[tuple[int, ...], ...] = (
 )
 
 
+#: LIBERO-GOAL's 40-d state (:class:`~ppl_rl.envs.libero.LiberoEnv`; every task of the suite has
+#: the same scene): the proprioception (end-effector position and axis-angle, the two finger joints;
+#: 8), the four movable objects in the BDDL's order (akita_black_bowl_1, cream_cheese_1,
+#: wine_bottle_1, plate_1; position and quaternion, 7 each), then the four fixture joints sorted by
+#: name (the stove's button, the cabinet's bottom, middle and top drawers; 1 each).
+#: ``tests/envs/test_libero.py`` checks it against every task's env.
+LIBERO_GOAL_ENTITIES: tuple[tuple[int, ...], ...] = (
+    tuple(range(8)),
+    *(tuple(range(8 + 7 * k, 15 + 7 * k)) for k in range(4)),
+    *((36 + j,) for j in range(4)),
+)
+
+
 def tabletop_entities() -> tuple[tuple[int, ...], ...]:
     """The tabletop state's entities (:data:`ppl_rl.envs.sim.STATE_DIM`): the gripper (position,
     width), each object of ``scene.OBJECTS`` (position, yaw sin/cos), the drawer, the button."""
@@ -35,4 +48,6 @@ def state_entities(suite: str) -> tuple[tuple[int, ...], ...] | None:
         return tabletop_entities()
     if suite == "metaworld":
         return METAWORLD_ENTITIES
+    if suite == "libero_goal":
+        return LIBERO_GOAL_ENTITIES
     return None

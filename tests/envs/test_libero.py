@@ -208,6 +208,27 @@ def test_collect_demos_writes_a_libero_demo_folder(tmp_path, libero):
     assert ds.action_dim == 7 and ds.state_dim == 8 + 7 * 4 + 4
 
 
+def test_the_entity_layout_is_every_libero_goal_tasks_state(libero, suite):
+    # policy.state_encoder=entity (the default where a suite names its entities) reads
+    # LIBERO_GOAL_ENTITIES: the proprioception, each object's 7 numbers, each fixture joint.
+    from ppl_rl.envs.entities import LIBERO_GOAL_ENTITIES, state_entities
+    from ppl_rl.envs.libero import PROPRIO_DIM
+
+    assert state_entities("libero_goal") == LIBERO_GOAL_ENTITIES
+    for spec in suite.skills:
+        e = make_env(suite="libero_goal", skill=spec.name, render=False)
+        try:
+            objects, joints = e._objects, e._joints
+            sizes = [PROPRIO_DIM, *[7] * len(objects), *[1] * len(joints)]
+            assert [len(x) for x in LIBERO_GOAL_ENTITIES] == sizes, spec.name
+            assert [i for x in LIBERO_GOAL_ENTITIES for i in x] == list(range(e.state_dim)), spec.name
+            assert objects == ["akita_black_bowl_1", "cream_cheese_1", "wine_bottle_1", "plate_1"], spec.name
+        finally:
+            e.close()
+    cfg = load_config(["env.suite=libero", "policy.state_bounds=data"])
+    assert cfg.policy.state_encoder == "entity"
+
+
 def test_tasks_without_a_script_have_no_expert(libero, suite):
     from ppl_rl.envs import make_expert, suite_entry
 
