@@ -357,11 +357,14 @@ def prompt_weight_files(runs: Sequence[Mapping[str, Any]], out: str | Path) -> d
 
 
 def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, command: str = "",
-                       lighting: Mapping[str, Sequence[Mapping[str, Any]]] | None = None) -> Path:
+                       lighting: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
+                       compare: Sequence[tuple[str, str]] = ()) -> Path:
     """Writes ``<out>/RESULTS.md`` and the study figures; returns the markdown path.
 
     ``lighting`` (``{row label: [lighting file per seed]}``) adds the lighting tables
-    (:func:`lighting_table`).
+    (:func:`lighting_table`). ``compare``: ``(row, other)`` pairs of row labels compared on every
+    quantity (:data:`QUANTITIES`) besides :data:`COMPARISONS` and the variants, for rows those do
+    not name (``ppl_text`` as the study's PPL row, a labelled baseline).
     """
     from ppl_rl import plotting
     from ppl_rl.fileio import atomic_write_text
@@ -386,7 +389,13 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
     lifelong = [r for r in runs if r["lifelong"]]
     if lifelong:
         parts += ["", "## Lifelong learning", "", lifelong_table(lifelong)]
-    diffs = difference_table(runs)
+    groups = _group(runs)
+    for row, other in compare:
+        for label in (row, other):
+            if label not in groups:
+                raise ValueError(f"compare: no row labelled {label!r}; rows: {sorted(groups)}")
+    extra = [(row, other, QUANTITIES) for row, other in compare]
+    diffs = difference_table(runs, [*COMPARISONS, *variant_comparisons(runs), *extra])
     if diffs:
         parts += ["", "## Differences between methods (paired bootstrap over seeds and episodes)", "",
                   "`fwt`: each lifelong skill's kept checkpoint on the episodes that chose it (the paper's "

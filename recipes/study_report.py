@@ -13,7 +13,9 @@ plain row in the differences table (default minus variant, paired bootstrap). Wr
 
 ``lighting=<file name>`` (for example ``lighting=lighting_pretrain.json``) adds the lighting tables
 of every run folder that holds a file of that name (written by ``recipes/eval_lighting.py``),
-one row per row label, aggregated over seeds::
+one row per row label, aggregated over seeds. ``compare=<row>:<other>`` (repeatable) adds the
+differences of two rows the default comparisons do not name (row labels, e.g.
+``compare=ppl_text:sequential``)::
 
     python recipes/study_report.py out=runs/report lighting=lighting_pretrain.json \
         runs/study/ppl_seed1 runs/study/ppl_seed2 runs/study/ppl_text_seed1 runs/study/ppl_text_seed2
@@ -26,13 +28,20 @@ import sys
 from pathlib import Path
 
 
-def parse(argv: list[str]) -> tuple[Path, list[tuple[str | None, Path]], str | None]:
+def parse(argv: list[str]) -> tuple[Path, list[tuple[str | None, Path]], str | None, list[tuple[str, str]]]:
     out = Path("runs/report")
     lighting = None
     folders: list[tuple[str | None, Path]] = []
+    compare: list[tuple[str, str]] = []
     for arg in argv:
         if arg.startswith("out="):
             out = Path(arg[4:])
+            continue
+        if arg.startswith("compare="):
+            row, sep, other = arg[len("compare="):].partition(":")
+            if not sep or not row or not other:
+                raise SystemExit(f"error: {arg!r}: expected compare=<row label>:<other row label>")
+            compare.append((row, other))
             continue
         if arg.startswith("lighting="):
             lighting = arg[len("lighting="):]
@@ -43,8 +52,8 @@ def parse(argv: list[str]) -> tuple[Path, list[tuple[str | None, Path]], str | N
         label, sep, path = arg.rpartition("=")
         folders.append((label if sep else None, Path(path)))
     if not folders:
-        raise SystemExit("usage: study_report.py [out=DIR] [lighting=FILE] [LABEL=]RUN_DIR ...")
-    return out, folders, lighting
+        raise SystemExit("usage: study_report.py [out=DIR] [lighting=FILE] [compare=ROW:OTHER ...] [LABEL=]RUN_DIR ...")
+    return out, folders, lighting, compare
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -52,7 +61,7 @@ def main(argv: list[str] | None = None) -> Path:
     from ppl_rl.study import write_study_report
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    out, folders, lighting_file = parse(argv)
+    out, folders, lighting_file, compare = parse(argv)
     runs = []
     lighting: dict[str, list[dict]] = {}
     for label, folder in folders:
@@ -67,8 +76,13 @@ def main(argv: list[str] | None = None) -> Path:
             lighting.setdefault(label or r["method"], []).append(json.loads((folder / lighting_file).read_text()))
     if lighting_file and not lighting:
         raise SystemExit(f"error: lighting={lighting_file}: no run folder given holds that file")
+    labels = {r.get("label") or r["method"] for r in runs}
+    for row, other in compare:
+        for label in (row, other):
+            if label not in labels:
+                raise SystemExit(f"error: compare={row}:{other}: no row labelled {label!r}; rows: {sorted(labels)}")
     report = write_study_report(runs, out, command="python recipes/study_report.py " + " ".join(argv),
-                                lighting=lighting)
+                                lighting=lighting, compare=compare)
     print(report.read_text())
     return report
 

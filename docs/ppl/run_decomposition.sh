@@ -78,12 +78,13 @@ defaults)
     [+backbone]="prompt.unfreeze=[backbone] $copy"
     [m_new20]="prompt.m_new=20 $copy"
     [lr1e-2]="train.lr_lifelong=1e-2 $copy"
+    [lr1e-1]="train.lr_lifelong=1e-1 $copy"
     [token_map]="prompt.token_map=true $copy"
     [token_map_lr3e-3]="prompt.token_map=true prompt.token_map_lr=3e-3 $copy"
     [steps4000]="train.lifelong_steps=4000 $copy"
   )
-  order=(base +cross_attn +cond_encoder +ffn +self_attn +state_encoder +final +backbone m_new20 lr1e-2 token_map
-         token_map_lr3e-3 steps4000)
+  order=(base +cross_attn +cond_encoder +ffn +self_attn +state_encoder +final +backbone m_new20 lr1e-2 lr1e-1
+         token_map token_map_lr3e-3 steps4000)
   ;;
 *) echo "unknown set $set_name; valid: flat defaults" >&2; exit 2 ;;
 esac

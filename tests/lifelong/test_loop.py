@@ -310,6 +310,13 @@ def test_study_report_from_finished_folders(ppl_results, workdir):
     assert (workdir / "report" / "prompt_weights.png").exists()
     with pytest.raises(SystemExit, match="no results.json"):
         study_report.main([f"out={workdir / 'report2'}", str(workdir / "nowhere")])
+    # compare=<row>:<other>: two rows the default comparisons do not name (here the same run
+    # twice, so every difference is 0), and one line naming an unknown row.
+    text = study_report.main([f"out={workdir / 'report3'}", "compare=ppl (a):ppl (b)", f"ppl (a)={workdir / 'ppl'}",
+                              f"ppl (b)={workdir / 'ppl'}"]).read_text()
+    assert "| ppl (a) - ppl (b) | fwt | 1 | 2 | +0.000 |" in text
+    with pytest.raises(SystemExit, match="no row labelled 'lora'"):
+        study_report.main([f"out={workdir / 'report4'}", "compare=ppl:lora", str(workdir / "ppl")])
 
 
 def test_constant_state_dimensions_take_the_scene_range(workdir, ppl_results):
