@@ -42,10 +42,12 @@ POLICY_STATES = ("privileged", "proprio")
 #: Lifelong learning rate per method when ``train.lr_lifelong`` is unset. Measured on the earlier
 #: default profile (epsilon prediction, batch 32, 600 steps per skill), seed 0, from the same
 #: pre-trained checkpoints, grid {1e-3, 1e-2, 3e-2} for both (docs/RESULTS.md, section 3): PPL FWT
-#: 0.06 / 0.18 / 0.23; LoRA 0.18 / 0.21 / diverged; not searched again for the current recipe. The PPL
-#: ablations use PPL's value so that they differ from it in one thing only. Sequential and ER
-#: fine-tune at ``lr_backbone``.
-LIFELONG_LR: dict[str, float] = {"lora": 1e-2, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2,
+#: 0.06 / 0.18 / 0.23; LoRA 0.18 / 0.21 / diverged. LoRA measured again on today's defaults (entity
+#: encoder, 2000 steps per skill, seed 0, the five lifelong skills, docs/RESULTS.md Part 0): FWT
+#: 0.56 at 1e-2 (0.00 on two skills) against 0.95 at 1e-3 (0.96 with adapters on every layer,
+#: which diverge at 1e-2), hence 1e-3. The PPL ablations use PPL's value so that they differ from
+#: it in one thing only. Sequential and ER fine-tune at ``lr_backbone``.
+LIFELONG_LR: dict[str, float] = {"lora": 1e-3, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2,
                                  "ppl_alg1": 3e-2, "ppl_xattn": 3e-2}
 
 #: Values of ``baseline.lora_targets``.
