@@ -369,6 +369,11 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
     from ppl_rl import plotting
     from ppl_rl.fileio import atomic_write_text
 
+    groups = _group(runs)
+    for row, other in compare:
+        for label in (row, other):
+            if label not in groups:
+                raise ValueError(f"compare: no row labelled {label!r}; rows: {sorted(groups)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = runs[0]["config"]
@@ -389,11 +394,6 @@ def write_study_report(runs: Sequence[Mapping[str, Any]], out: str | Path, comma
     lifelong = [r for r in runs if r["lifelong"]]
     if lifelong:
         parts += ["", "## Lifelong learning", "", lifelong_table(lifelong)]
-    groups = _group(runs)
-    for row, other in compare:
-        for label in (row, other):
-            if label not in groups:
-                raise ValueError(f"compare: no row labelled {label!r}; rows: {sorted(groups)}")
     extra = [(row, other, QUANTITIES) for row, other in compare]
     diffs = difference_table(runs, [*COMPARISONS, *variant_comparisons(runs), *extra])
     if diffs:

@@ -76,13 +76,11 @@ def main(argv: list[str] | None = None) -> Path:
             lighting.setdefault(label or r["method"], []).append(json.loads((folder / lighting_file).read_text()))
     if lighting_file and not lighting:
         raise SystemExit(f"error: lighting={lighting_file}: no run folder given holds that file")
-    labels = {r.get("label") or r["method"] for r in runs}
-    for row, other in compare:
-        for label in (row, other):
-            if label not in labels:
-                raise SystemExit(f"error: compare={row}:{other}: no row labelled {label!r}; rows: {sorted(labels)}")
-    report = write_study_report(runs, out, command="python recipes/study_report.py " + " ".join(argv),
-                                lighting=lighting, compare=compare)
+    try:  # write_study_report checks the compare rows before it writes anything
+        report = write_study_report(runs, out, command="python recipes/study_report.py " + " ".join(argv),
+                                    lighting=lighting, compare=compare)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
     print(report.read_text())
     return report
 
