@@ -34,7 +34,7 @@ def _take_dims(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
 
 
 def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_flow: bool = True,
-                    render: bool = True, n_envs: int | None = None) -> TransformedEnv:
+                    render: bool = True, n_envs: int | None = None, defer_flow: bool = False) -> TransformedEnv:
     """The skill's env with the transforms every policy here expects.
 
     ``InitTracker`` (``is_init``, which resets the actor's action queue), the optical-flow transform
@@ -52,6 +52,12 @@ def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_f
         render: render images (required for flow).
         n_envs: ``None`` for one episode at a time; an int for a batch of that many simulators
             (:class:`~ppl_rl.envs.SkillBatchEnv`, batched evaluation).
+        defer_flow: the flow transform hands on the frame pair instead of the flow
+            (``OpticalFlowTransform(deferred=True)``), and the policy computes the flow where it
+            reads it (the strategies' evaluation policies carry a
+            :class:`~ppl_rl.modules.flow.DeferredFlow`): once per planned chunk instead of every
+            step, with the same result. For policies only; a reader of ``FLOW`` at every step (the
+            prompt-weight trace) needs the eager default.
     """
     from ppl_rl.envs import make_env
     from ppl_rl.modules.flow import OpticalFlowTransform
@@ -62,7 +68,7 @@ def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_f
                    max_episode_steps=cfg.env.max_episode_steps)
     transforms = [InitTracker()]
     if with_flow:
-        transforms.append(OpticalFlowTransform(backend=cfg.data.flow_backend))
+        transforms.append(OpticalFlowTransform(backend=cfg.data.flow_backend, deferred=defer_flow))
     state = keys.STATE
     dims = policy_state_dims(cfg)
     if dims is not None:  # the policy's part of the state (the datasets keep the same dimensions)

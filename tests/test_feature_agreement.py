@@ -206,7 +206,11 @@ def test_proprio_image_policy_inputs_equal_training_windows_and_hold_no_object_s
     policy = s.eval_policy(TextEmbedding(encoder="tiny-clip", tiny_dim=32), SKILL, 0, mode="scoped", seed=0)
     read = set(policy.in_keys)
     assert keys.IMAGE_HISTORY in read and keys.STATE_HISTORY in read
-    assert not read & {keys.STATE, keys.IMAGE}, read  # the whole state (object poses) is never read
+    assert keys.STATE not in read, read  # the whole state (object poses) is never read
+    # The current frame only for the motion-aware query's flow (computed where the policy plans).
+    from ppl_rl.modules.flow import DeferredFlow
+
+    assert keys.IMAGE not in read - set(DeferredFlow().in_keys), read
     assert s.policy.config.state_dim == 4 and s.policy.image_encoder is not None
     loss = s.loss(ds.sample(4).set(keys.TEXT_EMBEDDING, torch.zeros(4, 32)))["loss_diffusion"]
     assert torch.isfinite(loss)

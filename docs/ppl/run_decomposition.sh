@@ -66,7 +66,9 @@ defaults)
   # study's entries.
   common=("data.lifelong_skills=[place_cube_on_plate,close_drawer,put_mug_in_drawer]" "prompt.modes=[scoped]"
           method=ppl)
-  copy="pretrain_from=$out/decomp_base"
+  # PRETRAIN also stands in for `base`'s pre-training in the other probes, so that a probe can run
+  # without `base` (its pre-training is then PRETRAIN's, and the rows compare by its digests).
+  copy="pretrain_from=${PRETRAIN:-$out/decomp_base}"
   probe=(
     [base]="${PRETRAIN:+pretrain_from=$PRETRAIN}"
     [+state_encoder]="prompt.unfreeze=[state_encoder] $copy"
@@ -79,12 +81,13 @@ defaults)
     [m_new20]="prompt.m_new=20 $copy"
     [lr1e-2]="train.lr_lifelong=1e-2 $copy"
     [lr1e-1]="train.lr_lifelong=1e-1 $copy"
+    [lr3e-3]="train.lr_lifelong=3e-3 $copy"
     [token_map]="prompt.token_map=true $copy"
     [token_map_lr3e-3]="prompt.token_map=true prompt.token_map_lr=3e-3 $copy"
     [steps4000]="train.lifelong_steps=4000 $copy"
   )
   order=(base +cross_attn +cond_encoder +ffn +self_attn +state_encoder +final +backbone m_new20 lr1e-2 lr1e-1
-         token_map token_map_lr3e-3 steps4000)
+         lr3e-3 token_map token_map_lr3e-3 steps4000)
   ;;
 *) echo "unknown set $set_name; valid: flat defaults" >&2; exit 2 ;;
 esac

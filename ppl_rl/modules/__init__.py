@@ -12,9 +12,11 @@ from ppl_rl.modules.actor import EMA, ChunkDiffusionActor, DiffusionChunkPlanner
 from ppl_rl.modules.attention import CrossAttention, PrefixSelfAttention, prefix_causal_mask
 from ppl_rl.modules.flow import (
     FLOW_BACKENDS,
+    DeferredFlow,
     OpticalFlowTransform,
     RaftFlow,
     compute_flow,
+    deferred_flow_keys,
     make_flow_estimator,
 )
 from ppl_rl.modules.lora import TaskLoRA
@@ -32,6 +34,7 @@ __all__ = [
     "TEXT_ENCODERS",
     "CrossAttention",
     "ChunkDiffusionActor",
+    "DeferredFlow",
     "DiffusionChunkPlanner",
     "DiffusionPolicy",
     "DiffusionPolicyConfig",
@@ -46,6 +49,7 @@ __all__ = [
     "TaskLoRA",
     "TextEmbedding",
     "compute_flow",
+    "deferred_flow_keys",
     "make_flow_estimator",
     "orthogonal_rows",
     "prefix_causal_mask",

@@ -491,6 +491,10 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         use_prompt: read ``PROMPT`` from the input when no ``prompt_module`` is given.
             Defaults to ``True``.
         seed: seed of the module's own ``torch.Generator`` (``None``: the global RNG).
+        observation_module: optional TensorDict module run first on the rows being planned, before
+            the prompt module: what computes an observation only where it is read, such as
+            :class:`~ppl_rl.modules.flow.DeferredFlow` (the flow of a deferred
+            :class:`~ppl_rl.modules.flow.OpticalFlowTransform`, once per chunk).
         min_plan_rows: a planning call with fewer rows is padded (copies of its first row, with
             zero noise, discarded) to this many. MKL's float32 GEMM takes another path, with other
             rounding, for very small row counts (measured here: ``M < 16`` rows for 384-wide
@@ -517,6 +521,7 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         use_prompt: bool = True,
         seed: int | None = None,
         min_plan_rows: int = 16,
+        observation_module: nn.Module | None = None,
     ) -> None:
         super().__init__()
         if min_plan_rows < 1:
@@ -528,7 +533,10 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         if not 1 <= self.n_action_steps <= policy.config.horizon:
             raise ValueError(f"need 1 <= n_action_steps <= horizon, got {self.n_action_steps}")
         self.use_prompt = use_prompt
+        self.observation_module = observation_module
         in_keys = list(policy.obs_keys)
+        if observation_module is not None:
+            in_keys += [k for k in getattr(observation_module, "in_keys", []) if k not in in_keys]
         if prompt_module is not None:
             in_keys += [k for k in getattr(prompt_module, "in_keys", []) if k not in in_keys]
         elif use_prompt:
@@ -572,6 +580,8 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         # The whole input is passed on (not only `in_keys`): the prompt module may read keys
         # decided after construction (the skill id once the pool is switched to "scoped").
         sub = flat.exclude("next")
+        if self.observation_module is not None:  # before the padding: computed for real rows only
+            sub = self.observation_module(sub)
         if pad:
             sub = sub[torch.cat([torch.arange(n), torch.zeros(pad, dtype=torch.long)])]
         sub = sub.clone(False)
@@ -621,9 +631,11 @@ class ChunkDiffusionActor(MultiStepActorWrapper):
         use_prompt: bool = True,
         seed: int | None = None,
         min_plan_rows: int = 16,
+        observation_module: nn.Module | None = None,
     ) -> None:
         planner = DiffusionChunkPlanner(policy, prompt_module=prompt_module, n_action_steps=n_action_steps,
-                                        use_prompt=use_prompt, seed=seed, min_plan_rows=min_plan_rows)
+                                        use_prompt=use_prompt, seed=seed, min_plan_rows=min_plan_rows,
+                                        observation_module=observation_module)
         super().__init__(planner, n_steps=policy.config.horizon, action_keys=[ACTION], chunk_keys=[ACTION_CHUNK],
                          init_key=IS_INIT, replan_interval=planner.n_action_steps)
 

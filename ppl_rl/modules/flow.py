@@ -6,7 +6,10 @@ Two entry points:
   Farneback), used when a demo dataset is built.
 * :class:`OpticalFlowTransform` – a TorchRL :class:`~torchrl.envs.Transform` that keeps the
   previous frame of every batch element during a rollout (zero flow on reset) and, on replay-buffer
-  samples, computes the flow between consecutive frames along a time dimension.
+  samples, computes the flow between consecutive frames along a time dimension. With
+  ``deferred=True`` it only hands the frame pair on, and :class:`DeferredFlow`, run by the actor on
+  the rows that re-plan, computes the flow where a policy reads it (once per action chunk instead
+  of every env step).
 
 The RAFT backend (:class:`RaftFlow`) needs the optional ``torchvision`` dependency
 (``pip install ppl_rl[raft]``); it is imported when the estimator is built, never at import time.
@@ -27,7 +30,8 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Composite, Unbounded
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import Transform
 from torchrl.envs.transforms.utils import _get_reset
 
@@ -232,6 +236,17 @@ def make_flow_estimator(
     return functools.partial(compute_flow, backend=backend)
 
 
+def deferred_flow_keys(flow_key: NestedKey) -> tuple[NestedKey, NestedKey]:
+    """The keys a deferred :class:`OpticalFlowTransform` writes in place of ``flow_key``.
+
+    ``(<flow_key>_prev_frame, <flow_key>_is_zero)``: the frame the flow starts from (uint8
+    ``[..., 3, H, W]``) and whether the flow is zero there (bool ``[..., 1]``: an episode's first
+    step, or a step taken without a reset).
+    """
+    key = (flow_key,) if isinstance(flow_key, str) else tuple(flow_key)
+    return (*key[:-1], f"{key[-1]}_prev_frame"), (*key[:-1], f"{key[-1]}_is_zero")
+
+
 class OpticalFlowTransform(Transform):
     """Optical flow from the previous camera frame to the current one.
 
@@ -253,6 +268,12 @@ class OpticalFlowTransform(Transform):
         raft_weights: local weights file for RAFT; ``None`` gives random weights (tests).
         episode_key: optional key of episode ids used by :meth:`forward`. Default ``None``.
         reset_key: reset key of the parent env; inferred from the parent when ``None``.
+        deferred: in an env, write the flow's frame pair instead of the flow: the previous frame
+            and a zero-flow flag under :func:`deferred_flow_keys` of each out key (the current
+            frame is the in key itself). :class:`DeferredFlow` then computes the same flow, bit for
+            bit, where a policy reads it. A policy that plans a chunk of actions reads it once per
+            chunk, so the env step no longer pays for the flow of the steps in between. The
+            offline path (:meth:`forward`) is unchanged. Defaults to False.
 
     Example:
         >>> import torch
@@ -271,6 +292,7 @@ class OpticalFlowTransform(Transform):
         raft_weights: str | Path | None = None,
         episode_key: NestedKey | None = None,
         reset_key: NestedKey | None = None,
+        deferred: bool = False,
     ) -> None:
         in_keys = [IMAGE] if in_keys is None else list(in_keys)
         out_keys = [FLOW] if out_keys is None else list(out_keys)
@@ -278,15 +300,35 @@ class OpticalFlowTransform(Transform):
             raise ValueError(
                 f"OpticalFlowTransform: in_keys {in_keys} and out_keys {out_keys} differ in length"
             )
+        #: The flow's keys, one per in key (the out keys, unless deferred: then TorchRL's out keys
+        #: are the pairs' keys, what the env writes).
+        self.flow_keys = list(out_keys)
+        if deferred:
+            out_keys = [k for flow_key in out_keys for k in deferred_flow_keys(flow_key)]
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.backend = backend
         self.estimator = make_flow_estimator(backend, raft_weights=raft_weights)
         self.episode_key = episode_key
         self._reset_key = reset_key
+        self.deferred = bool(deferred)
         # Per in_key: last frame and last flow, shaped like the env batch (not buffers: they are
-        # rollout state, not model state, and must not land in checkpoints).
+        # rollout state, not model state, and must not land in checkpoints). Deferred, the last
+        # flow is its frame pair: (previous frame, zero flag) of the last step.
         self._prev: dict[NestedKey, torch.Tensor] = {}
-        self._last_flow: dict[NestedKey, torch.Tensor] = {}
+        self._last_flow: dict[NestedKey, torch.Tensor | tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def _write(self, td: TensorDictBase, out_key: NestedKey, flow) -> None:
+        if self.deferred:
+            prev_key, zero_key = deferred_flow_keys(out_key)
+            td.set(prev_key, flow[0].clone())
+            td.set(zero_key, flow[1].clone())
+        else:
+            td.set(out_key, flow.clone())
+
+    def _zero_flow(self, image: torch.Tensor):
+        if self.deferred:  # the pair (frame, frame) flagged zero
+            return image.clone(), torch.ones(*image.shape[:-3], 1, dtype=torch.bool, device=image.device)
+        return torch.zeros(*image.shape[:-3], 2, *image.shape[-2:], device=image.device)
 
     # ------------------------------------------------------------------ env path
     @property
@@ -312,31 +354,35 @@ class OpticalFlowTransform(Transform):
         if tensordict is None:
             tensordict = tensordict_reset.empty()
         reset = _get_reset(self.reset_key, tensordict)
-        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+        for in_key, out_key in zip(self.in_keys, self.flow_keys, strict=True):
             image = tensordict_reset.get(in_key, None)
             if image is None:
                 if self.missing_tolerance:
                     continue
                 raise KeyError(f"{type(self).__name__}: {in_key!r} not found in the reset tensordict")
             self._check_image(in_key, image)
-            zeros = torch.zeros(*image.shape[:-3], 2, *image.shape[-2:], device=image.device)
             prev, last = self._prev.get(in_key), self._last_flow.get(in_key)
             if prev is None or prev.shape != image.shape or bool(reset.all()):
                 self._prev[in_key] = image.clone()
-                flow = zeros
+                flow = self._zero_flow(image)
             else:
                 # Partial reset of a batched env: only the reset elements restart.
                 prev = prev.clone()
                 prev[reset] = image[reset]
                 self._prev[in_key] = prev
-                flow = last.clone()
-                flow[reset] = 0.0
+                if self.deferred:  # the others keep their last pair (so the same flow)
+                    frame, zero = last[0].clone(), last[1].clone()
+                    frame[reset], zero[reset] = image[reset], True
+                    flow = (frame, zero)
+                else:
+                    flow = last.clone()
+                    flow[reset] = 0.0
             self._last_flow[in_key] = flow
-            tensordict_reset.set(out_key, flow.clone())
+            self._write(tensordict_reset, out_key, flow)
         return tensordict_reset
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+        for in_key, out_key in zip(self.in_keys, self.flow_keys, strict=True):
             image = next_tensordict.get(in_key, None)
             if image is None:
                 if self.missing_tolerance:
@@ -346,16 +392,18 @@ class OpticalFlowTransform(Transform):
             prev = self._prev.get(in_key)
             if prev is None or prev.shape != image.shape:
                 # Stepped without a reset (or the batch changed): nothing to compare with yet.
-                flow = torch.zeros(*image.shape[:-3], 2, *image.shape[-2:], device=image.device)
+                flow = self._zero_flow(image)
+            elif self.deferred:
+                flow = (prev, torch.zeros(*image.shape[:-3], 1, dtype=torch.bool, device=image.device))
             else:
                 flow = self._flow(prev, image)
             self._prev[in_key] = image.clone()
             self._last_flow[in_key] = flow
-            next_tensordict.set(out_key, flow)
+            self._write(next_tensordict, out_key, flow)
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+        for in_key, out_key in zip(self.in_keys, self.flow_keys, strict=True):
             try:
                 spec = observation_spec[in_key]
             except KeyError as err:
@@ -368,9 +416,15 @@ class OpticalFlowTransform(Transform):
                 raise ValueError(
                     f"{type(self).__name__}: spec of {in_key!r} must be [..., 3, H, W], got {tuple(shape)}"
                 )
-            observation_spec[out_key] = Unbounded(
-                shape=torch.Size([*shape[:-3], 2, *shape[-2:]]), dtype=torch.float32, device=spec.device
-            )
+            if self.deferred:
+                prev_key, zero_key = deferred_flow_keys(out_key)
+                observation_spec[prev_key] = spec.clone()
+                observation_spec[zero_key] = Binary(n=1, shape=torch.Size([*shape[:-3], 1]), dtype=torch.bool,
+                                                    device=spec.device)
+            else:
+                observation_spec[out_key] = Unbounded(
+                    shape=torch.Size([*shape[:-3], 2, *shape[-2:]]), dtype=torch.float32, device=spec.device
+                )
         return observation_spec
 
     # ------------------------------------------------------------------ offline path
@@ -383,7 +437,7 @@ class OpticalFlowTransform(Transform):
         Returns:
             The same tensordict with each out_key set to float32 ``[..., T, 2, H, W]``.
         """
-        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+        for in_key, out_key in zip(self.in_keys, self.flow_keys, strict=True):
             frames = tensordict.get(in_key, None)
             if frames is None:
                 if self.missing_tolerance:
@@ -420,5 +474,62 @@ class OpticalFlowTransform(Transform):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(backend={self.backend!r}, in_keys={self.in_keys}, "
-            f"out_keys={self.out_keys})"
+            f"out_keys={self.flow_keys}{', deferred=True' if self.deferred else ''})"
         )
+
+
+class DeferredFlow(TensorDictModuleBase):
+    """The flow of a deferred :class:`OpticalFlowTransform`, computed where it is read.
+
+    Reads the current frame (``image_key``) and the pair keys of :func:`deferred_flow_keys`
+    (``flow_key``); writes ``flow_key``, float32 ``[..., 2, H, W]``: zero where the flag is set,
+    the estimator's flow from the previous frame elsewhere. With the ``dis`` and ``farneback``
+    backends each pair is computed alone, so the result is the eager transform's to the bit. A
+    tensordict that already holds ``flow_key`` (an eager env, demonstration windows) or lacks the
+    pair (nothing to compute from) passes through unchanged.
+
+    :class:`~ppl_rl.modules.actor.ChunkDiffusionActor` runs it (``observation_module``) on the rows
+    that re-plan, before the prompt module reads the flow.
+
+    Args:
+        backend: ``"dis"`` (default), ``"farneback"`` or ``"raft"`` (the env transform's).
+        raft_weights: local weights file for RAFT (``None``: random weights).
+        image_key: the frame key. Default :data:`~ppl_rl.keys.IMAGE`.
+        flow_key: the flow key. Default :data:`~ppl_rl.keys.FLOW`.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> prev_key, zero_key = deferred_flow_keys(FLOW)
+        >>> td = TensorDict({IMAGE: torch.zeros(2, 3, 8, 8, dtype=torch.uint8),
+        ...                  prev_key: torch.zeros(2, 3, 8, 8, dtype=torch.uint8),
+        ...                  zero_key: torch.tensor([[True], [False]])}, [2])
+        >>> DeferredFlow()(td)[FLOW].shape
+        torch.Size([2, 2, 8, 8])
+    """
+
+    def __init__(self, backend: str = "dis", raft_weights: str | Path | None = None,
+                 image_key: NestedKey = IMAGE, flow_key: NestedKey = FLOW) -> None:
+        super().__init__()
+        self.backend = backend
+        self.estimator = make_flow_estimator(backend, raft_weights=raft_weights)
+        self.image_key, self.flow_key = image_key, flow_key
+        self.prev_key, self.zero_key = deferred_flow_keys(flow_key)
+        self.in_keys = [image_key, self.prev_key, self.zero_key]
+        self.out_keys = [flow_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = tensordict.keys(True, True)
+        if self.flow_key in keys or self.prev_key not in keys:
+            return tensordict
+        cur, prev = tensordict.get(self.image_key), tensordict.get(self.prev_key)
+        zero = tensordict.get(self.zero_key).reshape(cur.shape[:-3])
+        flow = torch.zeros(*cur.shape[:-3], 2, *cur.shape[-2:], device=cur.device)
+        rows = ~zero
+        if bool(rows.any()):
+            flow[rows] = self.estimator(prev[rows], cur[rows])
+        tensordict.set(self.flow_key, flow)
+        return tensordict
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(backend={self.backend!r}, flow_key={self.flow_key})"

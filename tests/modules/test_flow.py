@@ -8,13 +8,20 @@ import types
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import Bounded, Composite, LazyTensorStorage, ReplayBuffer, Unbounded
+from torchrl.data import Binary, Bounded, Composite, LazyTensorStorage, ReplayBuffer, Unbounded
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from ppl_rl import envs
 from ppl_rl.keys import FLOW, IMAGE
-from ppl_rl.modules.flow import FLOW_BACKENDS, OpticalFlowTransform, RaftFlow, compute_flow
+from ppl_rl.modules.flow import (
+    FLOW_BACKENDS,
+    DeferredFlow,
+    OpticalFlowTransform,
+    RaftFlow,
+    compute_flow,
+    deferred_flow_keys,
+)
 
 H = W = 32
 
@@ -179,6 +186,59 @@ def test_transformed_env_in_compose_and_batched_partial_reset():
     assert torch.equal(td_reset[FLOW][1], moved[1])
     nxt = env.step(td_reset.set("action", torch.zeros(2, 1)))["next"]
     assert (inner_mean(nxt[FLOW])[:, 0].sub(1.0).abs() < 0.3).all()
+
+
+PREV, ZERO = deferred_flow_keys(FLOW)
+
+
+def _eager_and_deferred(batch_size):
+    eager = TransformedEnv(MovingSquareEnv(batch_size=batch_size), OpticalFlowTransform())
+    deferred = TransformedEnv(MovingSquareEnv(batch_size=batch_size), OpticalFlowTransform(deferred=True))
+    return eager, deferred
+
+
+def test_deferred_specs_and_keys():
+    _, env = _eager_and_deferred([2])
+    check_env_specs(env)
+    spec = env.observation_spec
+    assert FLOW not in spec.keys()  # nothing computed by the env
+    assert spec[PREV].shape == (2, 3, H, W) and spec[PREV].dtype == torch.uint8
+    assert isinstance(spec[ZERO], Binary) and spec[ZERO].shape == (2, 1) and spec[ZERO].dtype == torch.bool
+    assert deferred_flow_keys(("next", "flow")) == (("next", "flow_prev_frame"), ("next", "flow_is_zero"))
+
+
+def test_deferred_flow_equals_eager_through_resets():
+    # The same flow, bit for bit, at every step of a batched env with a partial reset.
+    eager, deferred = _eager_and_deferred([2])
+    compute = DeferredFlow()
+    a, b = eager.reset(), deferred.reset()
+    assert torch.equal(compute(b.clone())[FLOW], a[FLOW])
+    assert b[ZERO].all()
+    for step in range(4):
+        a = eager.step(a.set("action", torch.zeros(2, 1)))["next"]
+        b = deferred.step(b.set("action", torch.zeros(2, 1)))["next"]
+        assert not b[ZERO].any()
+        assert torch.equal(compute(b.clone())[FLOW], a[FLOW]), step
+        assert (inner_mean(a[FLOW])[:, 0] > 0.7).all()  # a real flow, not zeros on both sides
+    reset = torch.tensor([[True], [False]])
+    a = eager.reset(a.clone().set("_reset", reset))
+    b = deferred.reset(b.clone().set("_reset", reset))
+    assert b[ZERO].reshape(-1).tolist() == [True, False]
+    assert torch.equal(compute(b.clone())[FLOW], a[FLOW])
+    a = eager.step(a.set("action", torch.zeros(2, 1)))["next"]
+    b = deferred.step(b.set("action", torch.zeros(2, 1)))["next"]
+    assert torch.equal(compute(b.clone())[FLOW], a[FLOW])
+
+
+def test_deferred_flow_passes_what_it_cannot_or_need_not_compute():
+    compute = DeferredFlow()
+    frames = torch.stack([square_frame(4, 8), square_frame(5, 8)])
+    given = TensorDict({IMAGE: frames, FLOW: torch.ones(2, 2, H, W)}, [2])
+    assert torch.equal(compute(given)[FLOW], torch.ones(2, 2, H, W))  # an eager env's flow stays
+    bare = TensorDict({IMAGE: frames}, [2])
+    assert FLOW not in compute(bare).keys()  # no frame pair: nothing to compute from
+    pair = TensorDict({IMAGE: frames[1:], PREV: frames[:1], ZERO: torch.tensor([[False]])}, [1])
+    assert torch.equal(compute(pair)[FLOW], compute_flow(frames[:1], frames[1:]))
 
 
 def test_with_package_env():

@@ -20,6 +20,7 @@ from ppl_rl.config import Config, policy_module_settings, resolve_lifelong_lr
 from ppl_rl.envs.entities import state_entities
 from ppl_rl.lifelong.strategies.fingerprint import state_tensors, tensor_fingerprint
 from ppl_rl.modules.actor import ChunkDiffusionActor, DiffusionPolicy, DiffusionPolicyConfig
+from ppl_rl.modules.flow import DeferredFlow
 from ppl_rl.objectives.diffusion import DiffusionLoss
 
 if TYPE_CHECKING:
@@ -190,7 +191,11 @@ class Strategy(abc.ABC):
             mode: ``"open"`` or ``"scoped"`` (prompt methods).
             seed: seed of the actor's sampling generator.
         """
-        actor = ChunkDiffusionActor(self.policy, prompt_module=self._eval_prompt_module(mode), seed=seed)
+        # A policy that reads the flow computes it itself when the env defers it (evaluation envs:
+        # `make_policy_env(defer_flow=True)`), once per planned chunk; an eager env's flow passes.
+        flow = DeferredFlow(backend=self.cfg.data.flow_backend) if self.reads_flow(self.cfg) else None
+        actor = ChunkDiffusionActor(self.policy, prompt_module=self._eval_prompt_module(mode), seed=seed,
+                                    observation_module=flow)
         return TensorDictSequential(text_module, actor)
 
     def _eval_prompt_module(self, mode: str) -> TensorDictModuleBase | None:
