@@ -6,14 +6,16 @@ Prints:
     ``--n-envs`` simulators, one policy call per chunk for all of them), with their ratio, and
     whether every episode's success and action digest agree between the two. For a policy that
     reads the flow, both with the flow computed by the env at every step (``eager``) and by the
-    policy when it plans a chunk (``deferred``, ``make_policy_env(defer_flow=True)``, what the
-    evaluator runs), each row's ratio to the eager one-at-a-time row too;
+    policy when it plans a chunk (``deferred``, ``make_policy_env(defer_flow=True)``), and the
+    same with only the frames read when the policy plans rendered (``deferred+lazy``,
+    ``lazy_render=True``: what the evaluator runs), each row's ratio to the eager one-at-a-time
+    row too;
   * env steps/s with 64 px rendering and random actions: ``TabletopEnv.rollout``, TorchRL's
     ``SerialEnv`` of N ``TabletopEnv`` and ``SkillBatchEnv`` (steps of all elements counted),
     per core used (``torch.get_num_threads()``).
 
 The policies are the default profile's PPL policy (4 layers, width 128, text-flow prompt query:
-64 px rendering every step, DIS flow every step or once per chunk) and multitask diffusion transformer (no images) with
+64 px rendering and DIS flow every step, or once per chunk) and multitask diffusion transformer (no images) with
 their initial weights: evaluation cost does not depend on what the weights are, and episodes then
 run to the skill's horizon (the slowest case).
 
@@ -88,18 +90,20 @@ def main() -> None:
     for method in args.method.split(","):
         cfg, make_policy, flow = _policy(method, args.skill)
         rows = {}
-        ways = (("eager", False), ("deferred", True)) if flow else (("", False),)
-        for way, defer in ways:
+        ways = ((("eager", False, False), ("deferred", True, False), ("deferred+lazy", True, True)) if flow
+                else (("", False, False),))
+        for way, defer, lazy in ways:
             for label, n_envs in (("one at a time", None), (f"batched, N={args.n_envs}", args.n_envs)):
                 # Images only where the policy reads them (the flow of a text-flow query), every way.
-                env = make_policy_env(cfg, args.skill, with_flow=flow, render=flow, n_envs=n_envs, defer_flow=defer)
+                env = make_policy_env(cfg, args.skill, with_flow=flow, render=flow, n_envs=n_envs, defer_flow=defer,
+                                      lazy_render=lazy)
                 rows[f"{way} {label}".strip()] = evaluate_policy(make_policy(), env, args.episodes, seed=0, skill=0,
                                                                  progress=False)
                 env.close()
         print(f"{method} ({'flow: 64 px rendering + DIS flow' if flow else 'no images'}):")
         base_label, base = next(iter(rows.items()))
         for label, r in rows.items():
-            print(f"  {label:>29}: {r.episodes_per_s:7.2f} episodes/s  ({r.wall_time_s:6.1f} s, "
+            print(f"  {label:>34}: {r.episodes_per_s:7.2f} episodes/s  ({r.wall_time_s:6.1f} s, "
                   f"{sum(r.episode_lengths)} env steps)  {r.episodes_per_s / base.episodes_per_s:5.1f}x {base_label}")
         labels = list(rows)
         for one, batched in zip(labels[::2], labels[1::2]):

@@ -34,7 +34,8 @@ def _take_dims(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
 
 
 def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_flow: bool = True,
-                    render: bool = True, n_envs: int | None = None, defer_flow: bool = False) -> TransformedEnv:
+                    render: bool = True, n_envs: int | None = None, defer_flow: bool = False,
+                    lazy_render: bool = False) -> TransformedEnv:
     """The skill's env with the transforms every policy here expects.
 
     ``InitTracker`` (``is_init``, which resets the actor's action queue), the optical-flow transform
@@ -58,14 +59,25 @@ def make_policy_env(cfg: Config, skill: str, lighting: str | None = None, with_f
             :class:`~ppl_rl.modules.flow.DeferredFlow`): once per planned chunk instead of every
             step, with the same result. For policies only; a reader of ``FLOW`` at every step (the
             prompt-weight trace) needs the eager default.
+        lazy_render: render only the frames a chunk-planning policy of ``cfg`` reads: the last
+            ``n_obs_steps`` frames (two for the flow) before each plan, every
+            ``policy.n_action_steps`` steps (``make_env(render_schedule=...)``); the other
+            steps repeat the last frame. With ``defer_flow``, for policies only (not for videos,
+            nor for a reader of every step).
     """
     from ppl_rl.envs import make_env
     from ppl_rl.modules.flow import OpticalFlowTransform
 
     use_image = cfg.policy.use_image
+    schedule = None
+    if lazy_render:
+        if with_flow and not defer_flow:
+            raise ValueError("lazy_render=True with an eager flow: the flow reads every frame (give defer_flow=True)")
+        window = max(cfg.policy.n_obs_steps if use_image else 1, 2 if with_flow else 1)
+        schedule = (cfg.policy.n_action_steps, window)
     env = make_env(suite=cfg.env.suite, skill=skill, image_size=cfg.env.image_size,
                    lighting=lighting or cfg.env.lighting, render=render or with_flow or use_image, n_envs=n_envs,
-                   max_episode_steps=cfg.env.max_episode_steps)
+                   max_episode_steps=cfg.env.max_episode_steps, render_schedule=schedule)
     transforms = [InitTracker()]
     if with_flow:
         transforms.append(OpticalFlowTransform(backend=cfg.data.flow_backend, deferred=defer_flow))

@@ -20,7 +20,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 
-from ppl_rl.envs.base import ACTION_DIM, SkillEnv
+from ppl_rl.envs.base import ACTION_DIM, SkillEnv, check_render_schedule
 from ppl_rl.envs.batched import SkillBatchEnv
 from ppl_rl.envs.expert import ScriptedExpert
 from ppl_rl.envs.lighting import LIGHT_PRESETS, LIGHT_SCHEDULES, LightingSchedule, valid_lighting
@@ -41,6 +41,7 @@ def make_env(
     device: str | torch.device = "cpu",
     n_envs: int | None = None,
     max_episode_steps: int | None = None,
+    render_schedule: tuple[int, int] | None = None,
 ) -> SkillEnv | SkillBatchEnv:
     """Builds the TorchRL env of one skill of a suite, with the suite's registry entry.
 
@@ -58,6 +59,10 @@ def make_env(
             ``i`` seeded with ``seed + i``).
         max_episode_steps: cap on the skill's horizon (``env.max_episode_steps``). Default
             ``None``: the skill's own.
+        render_schedule: ``(period, window)``: render only the ``window`` frames ending at every
+            multiple of ``period`` steps (:func:`~ppl_rl.envs.base.renders_at`), the frames a
+            policy that plans every ``period`` steps reads; the others repeat the last rendered
+            frame. Default ``None``: every frame.
 
     Returns:
         The suite's :class:`SkillEnv` (``TabletopEnv``, ``MetaWorldEnv``...) with batch size
@@ -74,12 +79,16 @@ def make_env(
     spec = get_suite(suite).skill(skill)
     if max_episode_steps is not None and max_episode_steps < spec.horizon:
         spec = dataclasses.replace(spec, horizon=int(max_episode_steps))
+    schedule = check_render_schedule(render_schedule)
     entry = suite_entry(suite)
     if n_envs is not None:
-        return entry.build_batch_env(spec, n_envs, render=render, seed=seed, device=device, image_size=image_size,
-                                     lighting=lighting, suite_name=suite)
-    return entry.make_env(spec, image_size=image_size, lighting=lighting, render=render, seed=seed, device=device,
-                          suite_name=suite)
+        env = entry.build_batch_env(spec, n_envs, render=render, seed=seed, device=device, image_size=image_size,
+                                    lighting=lighting, suite_name=suite)
+    else:
+        env = entry.make_env(spec, image_size=image_size, lighting=lighting, render=render, seed=seed,
+                             device=device, suite_name=suite)
+    env.render_schedule = schedule
+    return env
 
 
 def make_expert(env, seed: int = 0, noise: float = 0.1):

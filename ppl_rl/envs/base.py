@@ -102,6 +102,36 @@ def skill_specs(state_dim: int, image_size: int, render: bool, instruction: str,
     }
 
 
+def renders_at(schedule: tuple[int, int] | None, step: int) -> bool:
+    """Whether a frame is rendered at ``step`` of an episode under a render ``schedule``.
+
+    ``schedule`` is ``(period, window)``: the ``window`` frames that end at every multiple of
+    ``period`` (steps ``t`` with ``t % period == 0`` or ``t % period >= period - window + 1``);
+    ``None`` renders every step. A policy that plans a chunk every ``period`` steps (its
+    ``n_action_steps``), at steps ``0, period, 2 * period, ...``, and reads the last ``window``
+    frames when it plans (its image history, or the two frames of the optical flow), reads nothing
+    else.
+    """
+    if schedule is None:
+        return True
+    period, window = schedule
+    phase = step % period
+    return phase == 0 or phase >= period - window + 1
+
+
+def check_render_schedule(schedule) -> tuple[int, int] | None:
+    """``schedule`` as ``(period, window)`` ints, or ``None``; a clear error otherwise."""
+    if schedule is None:
+        return None
+    try:
+        period, window = (int(v) for v in schedule)
+    except (TypeError, ValueError):
+        raise ValueError(f"render_schedule must be (period, window) or None, got {schedule!r}") from None
+    if not 1 <= window <= period:
+        raise ValueError(f"render_schedule=(period={period}, window={window}) needs 1 <= window <= period")
+    return period, window
+
+
 class SkillEnv(EnvBase):
     """One skill of a suite as a TorchRL environment (batch size ``[]``), over a simulator.
 
@@ -149,6 +179,10 @@ class SkillEnv(EnvBase):
         self.suite_name = suite_name
         self.image_size = image_size
         self.render_images = bool(render)
+        #: ``(period, window)`` of :func:`renders_at`: at the steps it skips, the image repeats the
+        #: last rendered frame (nobody reads it). ``None`` (default): every step is rendered. A
+        #: simulator with :attr:`own_frames` renders in its own step, whatever the schedule.
+        self.render_schedule: tuple[int, int] | None = None
         self.lighting = LightingSchedule(lighting, skill.horizon)
         self.state_dim = state_dim
         self.action_dim = int(action_dim)
@@ -261,7 +295,8 @@ class SkillEnv(EnvBase):
         raise NotImplementedError(f"{type(self).__name__} renders with its own renderer (own_frames is False)")
 
     def _render_image(self) -> torch.Tensor:
-        self.render_into(self._frame)
+        if renders_at(self.render_schedule, self.step_count):
+            self.render_into(self._frame)
         img = torch.from_numpy(self._frame.transpose(2, 0, 1).copy())
         return img if self.device.type == "cpu" else img.to(self.device)
 

@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from ppl_rl import keys
-from ppl_rl.envs.base import SkillEnv, observation_tensordict, skill_specs
+from ppl_rl.envs.base import SkillEnv, observation_tensordict, renders_at, skill_specs
 
 __all__ = ["SkillBatchEnv"]
 
@@ -81,6 +81,9 @@ class SkillBatchEnv(EnvBase):
         self.suite_name = first.suite_name
         self.n_envs = n_envs
         self.render_images = bool(render)
+        #: As :attr:`SkillEnv.render_schedule <ppl_rl.envs.base.SkillEnv.render_schedule>`, per
+        #: element (each at its own episode step).
+        self.render_schedule: tuple[int, int] | None = None
         self.image_size = first.image_size
         self._renderer = None
         self._lights: np.ndarray | None = None
@@ -125,7 +128,7 @@ class SkillBatchEnv(EnvBase):
         self._states[i] = env.state()
         if self.render_images and env.own_frames:  # the element's simulator rendered it in its step
             self._frames[i] = env.current_frame()
-        elif self._renderer is not None:
+        elif self._renderer is not None and renders_at(self.render_schedule, env.step_count):
             lights = env.lighting(env.step_count)
             if self._lights is None or not np.array_equal(lights, self._lights):
                 self.envs[0].set_lights(lights)  # the shared renderer draws with model 0's lights

@@ -97,9 +97,10 @@ class StageEvaluator:
                "desc": f"eval {skill} ({mode})", "n_video": videos,
                "video_dir": self.video_root / tag / mode if videos else None}
         # Images only where something reads them (flow, videos): rendering is most of an env step.
-        # The flow is deferred to the policy, which computes it once per planned chunk.
+        # The flow is deferred to the policy, which computes it once per planned chunk, and only
+        # the frames it reads then are rendered (all of them for videos).
         make_env = partial(make_policy_env, cfg, skill, lighting=lighting, with_flow=self.data.with_flow,
-                           render=bool(videos), defer_flow=True)
+                           render=bool(videos), defer_flow=True, lazy_render=not videos)
         if cfg.eval.workers > 1:
             if self._workers is None:
                 self._workers = EvalWorkers(cfg.eval.workers)

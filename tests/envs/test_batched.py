@@ -60,3 +60,33 @@ def test_bad_inputs():
     td = batch.reset().set(keys.ACTION, torch.zeros(2, 3))
     with pytest.raises(ValueError, match="expects 'action' float32 of shape"):
         batch.step(td)
+
+
+@pytest.mark.parametrize("n_envs", [None, 2])
+def test_render_schedule_renders_the_frames_read_and_repeats_the_last_elsewhere(n_envs):
+    from ppl_rl.envs.base import renders_at
+
+    assert [t for t in range(18) if renders_at((8, 2), t)] == [0, 7, 8, 15, 16]
+    assert all(renders_at(None, t) for t in range(5)) and all(renders_at((4, 4), t) for t in range(9))
+    full = make_env(skill="grasp_cube", image_size=16, n_envs=n_envs, seed=3)
+    lazy = make_env(skill="grasp_cube", image_size=16, n_envs=n_envs, seed=3, render_schedule=(8, 2))
+    a, b = full.reset(), lazy.reset()
+    gen = torch.Generator().manual_seed(0)
+    last = b[keys.IMAGE].clone()
+    for t in range(1, 18):
+        action = torch.rand(*full.batch_size, 4, generator=gen) * 2 - 1
+        a = full.step(a.set(keys.ACTION, action))["next"]
+        b = lazy.step(b.set(keys.ACTION, action.clone()))["next"]
+        assert torch.equal(a[keys.STATE], b[keys.STATE])
+        if renders_at((8, 2), t):
+            assert torch.equal(a[keys.IMAGE], b[keys.IMAGE]), t
+            last = b[keys.IMAGE].clone()
+        else:
+            assert torch.equal(b[keys.IMAGE], last), t
+            assert not torch.equal(a[keys.IMAGE], last), t  # the scene did move: a frame was skipped
+
+
+def test_render_schedule_bad_values():
+    for bad, match in (((8, 0), "1 <= window <= period"), ((2, 3), "1 <= window"), ("ab", "period, window")):
+        with pytest.raises(ValueError, match=match):
+            make_env(skill="grasp_cube", image_size=16, render_schedule=bad)

@@ -20,8 +20,9 @@ def ppl_policy():
     return cfg, lambda: strategy.eval_policy(text, "press_button", 0, mode="scoped")
 
 
-def _run(cfg, make_policy, n_envs, episodes=20, defer_flow=False):
-    env = make_policy_env(cfg, "press_button", with_flow=True, n_envs=n_envs, defer_flow=defer_flow)
+def _run(cfg, make_policy, n_envs, episodes=20, defer_flow=False, lazy_render=False):
+    env = make_policy_env(cfg, "press_button", with_flow=True, n_envs=n_envs, defer_flow=defer_flow,
+                          lazy_render=lazy_render)
     try:
         return evaluate_policy(make_policy(), env, episodes, seed=7, skill=3, progress=False)
     finally:
@@ -63,16 +64,23 @@ def test_image_policy_episodes_are_the_same_batched_and_one_at_a_time(ppl_image_
 
 
 def test_deferred_flow_gives_the_same_episodes(ppl_policy, ppl_image_policy):
-    # The evaluator's envs defer the flow to the policy (computed once per planned chunk): every
-    # episode's success and action digest are those of the env computing it at every step,
-    # batched and one at a time, with and without images.
+    # The evaluator's envs defer the flow to the policy (computed once per planned chunk) and
+    # render only the frames it reads then: every episode's success and action digest are those of
+    # the env rendering and computing the flow at every step, batched and one at a time, with and
+    # without images.
     for (cfg, make_policy), episodes in ((ppl_policy, 8), (ppl_image_policy, 4)):
         eager = _run(cfg, make_policy, None, episodes=episodes)
         assert len(set(eager.action_digests)) == episodes
-        for n_envs in (None, episodes, 3):
-            deferred = _run(cfg, make_policy, n_envs, episodes=episodes, defer_flow=True)
+        for n_envs, lazy in ((None, False), (None, True), (episodes, True), (3, True)):
+            deferred = _run(cfg, make_policy, n_envs, episodes=episodes, defer_flow=True, lazy_render=lazy)
             assert deferred.successes == eager.successes and deferred.episode_lengths == eager.episode_lengths
-            assert deferred.action_digests == eager.action_digests, f"n_envs={n_envs}"
+            assert deferred.action_digests == eager.action_digests, f"n_envs={n_envs}, lazy_render={lazy}"
+
+
+def test_lazy_render_needs_the_deferred_flow(ppl_policy):
+    cfg, _ = ppl_policy
+    with pytest.raises(ValueError, match="defer_flow=True"):
+        make_policy_env(cfg, "press_button", with_flow=True, lazy_render=True)
 
 
 def test_neighbours_do_not_matter(ppl_policy):
