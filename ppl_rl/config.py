@@ -518,6 +518,10 @@ def validate_config(cfg: Config) -> None:
     check_baseline_config(cfg.baseline)
     check_train_config(cfg.train)
     check_eval_config(cfg.eval)
+    if cfg.policy.n_cond_layers and cfg.method == "ppl_xattn":
+        raise config_error("policy.n_cond_layers", cfg.policy.n_cond_layers,
+                           "method=ppl_xattn prefixes the cross-attention, which a condition layer has not; "
+                           "give policy.n_cond_layers=0 or another method")
 
 
 def check_run_settings(cfg: Config) -> None:

@@ -34,6 +34,9 @@ class DiffusionSettings:
         horizon: actions per predicted chunk. Defaults to 16.
         n_action_steps: actions executed per chunk before re-planning. Defaults to 8.
         n_layers: transformer layers. Defaults to 4.
+        n_cond_layers: encoder layers over the condition tokens after their MLP
+            (:class:`~ppl_rl.modules.transformer.ConditionEncoderLayer`, Diffusion Policy's
+            ``n_cond_layers``); prompt methods prefix their self-attention too. Defaults to 0.
         n_heads: attention heads. Defaults to 4.
         d_model: transformer width ``D``. Defaults to 128.
         dropout: attention/residual dropout. Defaults to 0.1.
@@ -55,6 +58,7 @@ class DiffusionSettings:
     horizon: int = 16
     n_action_steps: int = 8
     n_layers: int = 4
+    n_cond_layers: int = 0
     n_heads: int = 4
     d_model: int = 128
     dropout: float = 0.1

@@ -84,6 +84,7 @@ def check_policy_settings(c: Any, prefix: str = "") -> None:
     check_int(f"{prefix}horizon", c.horizon, 1)
     check_int(f"{prefix}n_action_steps", c.n_action_steps, 1, c.horizon, f"{prefix}horizon={c.horizon}")
     check_int(f"{prefix}n_layers", c.n_layers, 1)
+    check_int(f"{prefix}n_cond_layers", c.n_cond_layers, 0)
     check_int(f"{prefix}n_heads", c.n_heads, 1)
     check_int(f"{prefix}d_model", c.d_model, 1)
     if c.d_model % c.n_heads:
@@ -270,6 +271,7 @@ class DiffusionPolicy(nn.Module):
             n_cond_tokens=c.n_cond_tokens,
             embed_dim=c.d_model,
             n_layers=c.n_layers,
+            n_cond_layers=c.n_cond_layers,
             n_heads=c.n_heads,
             dropout=c.dropout,
             causal=c.causal,
@@ -384,7 +386,7 @@ class DiffusionPolicy(nn.Module):
                 optionally the noise and timesteps to train with (``DIFFUSION_NOISE``
                 ``[B, horizon, A]``, ``DIFFUSION_TIMESTEP`` ``[B]``), else they are drawn here
                 (``randn_like`` then ``randint`` from torch's global generator).
-            prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
+            prompt: prefix prompts ``[B, n_cond_layers + n_layers, Lp, D]`` or ``None``.
             state_map: ``[B, S, S]`` or ``None`` (:meth:`encode_obs`).
             token_map: ``[B, D, D]`` or ``None`` (:meth:`encode_obs`).
 
@@ -436,7 +438,7 @@ class DiffusionPolicy(nn.Module):
 
         Args:
             obs: observation batch with the keys of :attr:`obs_keys`.
-            prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
+            prompt: prefix prompts ``[B, n_cond_layers + n_layers, Lp, D]`` or ``None``.
             generator: seeded ``torch.Generator`` for the initial noise (deterministic sampling).
             noise: the initial noise ``[B, horizon, A]`` itself (then ``generator`` is unused:
                 DDIM with ``eta = 0`` draws nothing after it).

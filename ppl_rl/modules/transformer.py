@@ -135,6 +135,48 @@ class DiTDecoderLayer(nn.Module):
         return self.dropout(x) if self.training and self.dropout.p > 0 else x
 
 
+class ConditionEncoderLayer(nn.Module):
+    """Pre-LN encoder layer over the condition tokens: prefix self-attention -> feed-forward.
+
+    Diffusion Policy's transformer encodes its condition tokens with an MLP or, with
+    ``n_cond_layers > 0``, with transformer encoder layers; this is such a layer whose
+    self-attention takes a prefix prompt like the decoder's. A prompt here changes what the
+    observation tokens mean to every decoder layer's cross-attention, in a way that depends on the
+    tokens themselves (a prompt of the decoder's self-attention reaches the action tokens only).
+
+    Args:
+        embed_dim: model width ``D``.
+        n_heads: attention heads.
+        dropout: dropout of attention probabilities and residual branches.
+        ffn_mult: hidden width of the feed-forward block in multiples of ``D``.
+        prompt_placement: where prompts join the attention
+            (:data:`~ppl_rl.modules.attention.PROMPT_PLACEMENTS`).
+
+    Example:
+        >>> layer = ConditionEncoderLayer(32, 4)
+        >>> layer(torch.randn(2, 5, 32), prompt=torch.randn(2, 8, 32)).shape
+        torch.Size([2, 5, 32])
+    """
+
+    def __init__(self, embed_dim: int, n_heads: int, dropout: float = 0.0, ffn_mult: int = 4,
+                 prompt_placement: str = "pre_proj") -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(embed_dim)
+        self.self_attn = PrefixSelfAttention(embed_dim, n_heads, dropout=dropout, causal=False,
+                                             prompt_placement=prompt_placement)
+        self.norm2 = nn.LayerNorm(embed_dim)
+        self.ffn = FeedForward(embed_dim, ffn_mult * embed_dim, dropout)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, prompt: Tensor | None = None) -> Tensor:
+        """Condition tokens ``x [B, Tc, D]`` with this layer's raw prompt ``[B, Lp, D]`` (or ``None``)."""
+        x = x + self._drop(self.self_attn(self.norm1(x), prompt=prompt))
+        return x + self._drop(self.ffn(self.norm2(x)))
+
+    def _drop(self, x: Tensor) -> Tensor:
+        return self.dropout(x) if self.training and self.dropout.p > 0 else x
+
+
 @dataclass
 class ConditionCache:
     """Per-chunk cache of everything that depends on the observation only.
@@ -179,6 +221,11 @@ class PromptDiT(nn.Module):
         prompt_targets: ``"self"`` (default): a layer's prompt prefixes its self-attention over
             the action tokens; ``"self_cross"``: its first half does, its second half prefixes
             the cross-attention's condition tokens (``Lp`` then a multiple of 4).
+        n_cond_layers: :class:`ConditionEncoderLayer` s over the observation/text tokens after the
+            condition MLP (Diffusion Policy's ``n_cond_layers``; the diffusion-step token is not
+            among them, so that the observation tokens stay encoded once per chunk). Each takes a
+            prompt too: prompts are then ``[B, n_cond_layers + n_layers, Lp, D]``, the condition
+            layers' first. Defaults to 0 (the MLP only).
 
     Example:
         >>> dit = PromptDiT(action_dim=4, horizon=16, n_cond_tokens=3, embed_dim=32, n_layers=2)
@@ -208,8 +255,14 @@ class PromptDiT(nn.Module):
         moe_top_k: int = 2,
         prompt_placement: str = "pre_proj",
         prompt_targets: str = "self",
+        n_cond_layers: int = 0,
     ) -> None:
         super().__init__()
+        if n_cond_layers < 0:
+            raise ValueError(f"n_cond_layers must be >= 0, got {n_cond_layers}")
+        if n_cond_layers and prompt_targets != "self":
+            # A condition layer has no cross-attention for the second half of a self_cross prompt.
+            raise ValueError(f"n_cond_layers={n_cond_layers} needs prompt_targets='self', got {prompt_targets!r}")
         if n_cond_tokens < 0:
             raise ValueError(f"n_cond_tokens must be >= 0, got {n_cond_tokens}")
         if prompt_targets not in PROMPT_TARGETS:
@@ -221,6 +274,9 @@ class PromptDiT(nn.Module):
         self.n_cond_tokens = n_cond_tokens
         self.embed_dim = embed_dim
         self.n_layers = n_layers
+        self.n_cond_layers = int(n_cond_layers)
+        #: Layers that take a prompt: the condition layers, then the decoder layers.
+        self.n_prompt_layers = self.n_cond_layers + n_layers
         self.n_heads = n_heads
         self.ffn_type = ffn
 
@@ -232,6 +288,10 @@ class PromptDiT(nn.Module):
         # observation tokens can be encoded once per chunk and the step token once per step.
         self.cond_encoder = nn.Sequential(
             nn.Linear(embed_dim, 4 * embed_dim), nn.Mish(), nn.Linear(4 * embed_dim, embed_dim)
+        )
+        self.cond_layers = nn.ModuleList(
+            ConditionEncoderLayer(embed_dim, n_heads, dropout, ffn_mult, prompt_placement=prompt_placement)
+            for _ in range(self.n_cond_layers)
         )
         self.drop = nn.Dropout(emb_dropout)
         self.layers = nn.ModuleList(
@@ -263,20 +323,27 @@ class PromptDiT(nn.Module):
                 f"cond must be [B, {self.n_cond_tokens}, {self.embed_dim}], got {tuple(cond.shape)}"
             )
 
-    def _layer_prompts(self, prompt: Tensor | None, batch: int) -> list[Tensor | None]:
+    def _layer_prompts(self, prompt: Tensor | None, batch: int) -> tuple[list[Tensor | None], list[Tensor | None]]:
+        """The condition layers' prompts and the decoder layers' prompts (``None`` each without one)."""
         if prompt is None or prompt.shape[-2] == 0:
-            return [None] * self.n_layers
-        if prompt.dim() != 4 or prompt.shape[1] != self.n_layers or prompt.shape[3] != self.embed_dim:
-            raise ValueError(
-                f"prompt must be [B, n_layers={self.n_layers}, Lp, D={self.embed_dim}], "
-                f"got {tuple(prompt.shape)}"
-            )
+            return [None] * self.n_cond_layers, [None] * self.n_layers
+        n = self.n_prompt_layers
+        if prompt.dim() != 4 or prompt.shape[1] != n or prompt.shape[3] != self.embed_dim:
+            layers = (f"n_cond_layers + n_layers={n}" if self.n_cond_layers else f"n_layers={n}")
+            raise ValueError(f"prompt must be [B, {layers}, Lp, D={self.embed_dim}], got {tuple(prompt.shape)}")
         if prompt.shape[0] not in (1, batch):
             raise ValueError(f"prompt batch {prompt.shape[0]} does not match batch {batch}")
         if self.prompt_targets == "self_cross" and prompt.shape[2] % 4:
             raise ValueError(f"prompt_targets='self_cross' needs Lp divisible by 4 (self half, cross half; "
                              f"keys and values each), got Lp={prompt.shape[2]}")
-        return list(prompt.unbind(dim=1))
+        prompts = list(prompt.unbind(dim=1))
+        return prompts[: self.n_cond_layers], prompts[self.n_cond_layers :]
+
+    def _encode_tokens(self, memory: Tensor, prompts: list[Tensor | None]) -> Tensor:
+        """The condition layers over the (MLP-encoded) observation/text tokens."""
+        for layer, p in zip(self.cond_layers, prompts):
+            memory = layer(memory, prompt=p)
+        return memory
 
     def _split_targets(self, prompts: list[Tensor | None]) -> tuple[list[Tensor | None], list[Tensor | None]]:
         """Per layer, the self-attention prompt and the cross-attention prompt (``None``)."""
@@ -332,7 +399,7 @@ class PromptDiT(nn.Module):
             sample: noisy normalised action chunk ``[B, T, A]``.
             timestep: diffusion step, scalar or ``[B]``.
             cond: observation/text condition tokens ``[B, Tc, D]``.
-            prompt: prefix prompts ``[B, n_layers, Lp, D]`` (or batch 1, broadcast), or ``None``.
+            prompt: prefix prompts ``[B, n_prompt_layers, Lp, D]`` (or batch 1, broadcast), or ``None``.
 
         Returns:
             Predicted noise ``[B, T, A]``.
@@ -342,8 +409,11 @@ class PromptDiT(nn.Module):
         t = self._timesteps(timestep, b, sample.device)
         tokens = torch.cat([self.time_emb(t)[:, None], cond], dim=1)
         memory = self.cond_encoder(self._drop(tokens + self.cond_pos_emb))
+        cond_prompts, prompts = self._layer_prompts(prompt, b)
+        if self.n_cond_layers:
+            memory = torch.cat([memory[:, :1], self._encode_tokens(memory[:, 1:], cond_prompts)], dim=1)
         memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
-        prompts, cross = self._split_targets(self._layer_prompts(prompt, b))
+        prompts, cross = self._split_targets(prompts)
         memory_kv = self._prefixed_memory(memory_kv, cross)
         return self._decode(self._embed_actions(sample), memory_kv, prompts=prompts)
 
@@ -352,7 +422,7 @@ class PromptDiT(nn.Module):
 
         Args:
             cond: observation/text condition tokens ``[B, Tc, D]``.
-            prompt: prefix prompts ``[B, n_layers, Lp, D]`` or ``None``.
+            prompt: prefix prompts ``[B, n_prompt_layers, Lp, D]`` or ``None``.
 
         Returns:
             A :class:`ConditionCache` for :meth:`denoise`.
@@ -360,8 +430,10 @@ class PromptDiT(nn.Module):
         self._check_cond(cond)
         b = cond.shape[0]
         memory = self.cond_encoder(self._drop(cond + self.cond_pos_emb[:, 1:]))
+        cond_prompts, prompts = self._layer_prompts(prompt, b)
+        memory = self._encode_tokens(memory, cond_prompts)
         memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
-        prompts, cross = self._split_targets(self._layer_prompts(prompt, b))
+        prompts, cross = self._split_targets(prompts)
         memory_kv = self._prefixed_memory(memory_kv, cross)
         prompt_kv = [layer.self_attn.project_prompt(p) for layer, p in zip(self.layers, prompts)]
         return ConditionCache(memory_kv=memory_kv, prompt_kv=prompt_kv, batch_size=b)

@@ -458,3 +458,28 @@ def test_lora_target_sets_adapt_the_named_layers_and_train_only_the_new_adapter(
     assert not any(m in a for a in adapted for m in must_not), adapted
     assert trainable == {n for n, _ in s.modules.named_parameters() if "lora_" in n and ".grasp_banana." in n}
     assert with_grad <= trainable
+
+
+def test_condition_layers_take_prompts_and_lora_and_freeze_with_the_backbone():
+    # policy.n_cond_layers: PPL's components carry one more prompt per condition layer; a stage
+    # trains only them, and their prompts reach the loss through the condition layers; LoRA's
+    # attention adapters cover the condition layers' self-attention too.
+    cfg = load_config(["profile=smoke", "method=ppl", "policy.n_cond_layers=1"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    assert s.pool.n_layers == cfg.policy.n_layers + 1
+    s.setup_pretrain()
+    s.register_skill("grasp_cube", 0)
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    with_grad, trainable = _grads(s, cfg, groups)
+    assert with_grad == trainable == NEWEST
+    g = s.pool.P[1].grad.reshape(cfg.prompt.m_new, cfg.policy.n_layers + 1, -1)
+    assert g[:, 0].abs().sum() > 0  # the condition layer's prompts learn
+    cfg = load_config(["profile=smoke", "method=lora", "policy.n_cond_layers=1"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    s.setup_pretrain()
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    s.register_skill("grasp_banana", 4)
+    with_grad, trainable = _grads(s, cfg, groups)
+    assert any("cond_layers.0.self_attn.q_proj" in n for n in with_grad), trainable
+    with pytest.raises(Exception, match="policy.n_cond_layers"):
+        load_config(["method=ppl_xattn", "policy.n_cond_layers=1"])

@@ -105,3 +105,35 @@ def test_entity_state_encoder_reads_every_entity_with_the_same_weights():
     torch.testing.assert_close(enc(y)[:, 2], enc(x)[:, 2])
     with pytest.raises(ValueError, match=r"entity dimensions must lie in \[0, 7\)"):
         EntityStateEncoder(7, [(0, 7)], 16)
+
+
+def test_condition_layers_take_the_first_prompts_and_keep_the_cache_exact():
+    dit = _dit(n_cond_layers=1)
+    assert dit.n_prompt_layers == L + 1 and len(dit.cond_layers) == 1
+    x, t, cond, _ = _inputs()
+    prompt = torch.randn(3, L + 1, 8, D)
+    ref = dit(x, t, cond, prompt)
+    cache = dit.encode_condition(cond, prompt)
+    assert torch.allclose(dit.denoise(x, t, cache), ref, atol=1e-5)
+    # The condition layer's prompt changes the condition tokens, so the output...
+    other = prompt.clone()
+    other[:, 0] = torch.randn(3, 8, D)
+    assert not torch.allclose(dit(x, t, cond, other), ref, atol=1e-4)
+    # ...and only through them: the decoder's prompt-KV cache does not see it.
+    assert torch.equal(dit.encode_condition(cond, other).prompt_kv[0][0], cache.prompt_kv[0][0])
+    with pytest.raises(ValueError, match=r"n_cond_layers \+ n_layers=3"):
+        dit(x, t, cond, prompt[:, :L])
+    with pytest.raises(ValueError, match="n_cond_layers"):
+        _dit(n_cond_layers=-1)
+    with pytest.raises(ValueError, match="prompt_targets='self'"):
+        _dit(n_cond_layers=1, prompt_targets="self_cross")
+
+
+def test_no_condition_layers_is_the_plain_model_to_the_bit():
+    torch.manual_seed(0)
+    plain = _dit()
+    torch.manual_seed(0)
+    zero = _dit(n_cond_layers=0)
+    x, t, cond, prompt = _inputs()
+    assert torch.equal(plain(x, t, cond, prompt), zero(x, t, cond, prompt))
+    assert [n for n, _ in plain.named_parameters()] == [n for n, _ in zero.named_parameters()]

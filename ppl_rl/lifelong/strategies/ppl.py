@@ -43,7 +43,8 @@ class PPLStrategy(Strategy):
         # A layer's prompt: the self-attention prefix, then (ppl_xattn) the condition-token prefix.
         length = pc.prompt_length * (2 if self.prompt_targets == "self_cross" else 1)
         self.pool = PrimitivePromptPool(
-            n0, n_layers=cfg.policy.n_layers, prompt_length=length, embed_dim=cfg.policy.d_model,
+            n0, n_layers=cfg.policy.n_cond_layers + cfg.policy.n_layers, prompt_length=length,
+            embed_dim=cfg.policy.d_model,
             query_dim=pc.query_dim, seed=cfg.seed, prompt_init_std=initial_prompt_std(cfg),
             state_dim=state_dim if pc.state_map else 0, state_map_mix=pc.state_map_mix,
             token_dim=cfg.policy.d_model if pc.token_map else 0,
@@ -133,7 +134,7 @@ class PPLStrategy(Strategy):
         modules = {
             "state_encoder": [policy.state_encoder, policy.image_encoder],
             "text_proj": [policy.text_proj],
-            "cond_encoder": [model.cond_encoder],
+            "cond_encoder": [model.cond_encoder, model.cond_layers],
             "cross_attn": [m for layer in layers for m in (layer.norm2, layer.cross_attn)],
             "self_attn": [m for layer in layers for m in (layer.norm1, layer.self_attn)],
             "ffn": [m for layer in layers for m in (layer.norm3, layer.ffn)],

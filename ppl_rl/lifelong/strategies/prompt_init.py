@@ -31,8 +31,9 @@ def new_component_std(policy: DiffusionPolicy, prompt_targets: str) -> float:
     """Per-entry std of a stage's new components with ``prompt.placement=post_proj``: the RMS of
     the projected keys and values the prompts sit beside (every self-attention's, and with
     ``prompt_targets=self_cross`` every cross-attention's too), as trained so far."""
-    attn = [m for layer in policy.model.layers for m in (layer.self_attn, layer.cross_attn)
-            if prompt_targets == "self_cross" or m is layer.self_attn]
+    attn = [layer.self_attn for layer in policy.model.cond_layers]
+    attn += [m for layer in policy.model.layers for m in (layer.self_attn, layer.cross_attn)
+             if prompt_targets == "self_cross" or m is layer.self_attn]
     return projection_rms(*(lin for a in attn for lin in (a.k_proj, a.v_proj)))
 
 
