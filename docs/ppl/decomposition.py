@@ -27,7 +27,8 @@ SETS = {
               "entity+state_map"]),
     "defaults": (["place_cube_on_plate", "close_drawer", "put_mug_in_drawer"],
                  ["base", "token_map", "+cond_encoder", "+cross_attn", "+ffn", "+self_attn", "+state_encoder",
-                  "+final", "+backbone", "m_new20", "lr1e-2", "lr1e-1", "token_map_lr3e-3", "steps4000"]),
+                  "+final", "+backbone", "m_new20", "lr1e-2", "lr1e-1", "lr3e-3", "token_map_lr3e-3",
+                  "steps4000"]),
 }
 SKILLS, ORDER = SETS["flat"]
 
