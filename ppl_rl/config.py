@@ -210,6 +210,17 @@ class PromptConfig:
     #: every entry by about the rate per step, so a map's first step changes a token by about
     #: ``rate * D`` (D = 128 inputs) where a state map's changes the state by ``rate * S``.
     token_map_lr: float = field(default=1e-2, metadata=LIFELONG_ONLY)
+    #: ``r > 0``: a lifelong stage's new components also carry rank-``r`` changes of the decoder
+    #: layers' self-attention projections (query, key, value, output), mixed by the components'
+    #: weights over the skill's own stage (``Delta W = sum alpha_m DB_m DA_m``, DB zero at
+    #: creation; :class:`~ppl_rl.modules.prompt_pool.PrimitivePromptPool`, ``delta_rank``). A prefix
+    #: adds keys and values to attend to; a weight delta changes what a layer computes from a
+    #: token, which the decomposition found a new skill lacks (docs/PPL.md, section 5). An old
+    #: skill's delta is made of its own frozen factors: scoped BWT stays exactly 0. PPL methods
+    #: with pre-trained prompts only; 0 (default): none.
+    delta_rank: int = field(default=0, metadata=LIFELONG_ONLY)
+    #: Learning rate of the weight-delta factors (Adam), the rate of LoRA's adapters.
+    delta_lr: float = field(default=1e-3, metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -600,6 +611,12 @@ def check_prompt_config(q: PromptConfig, method: str) -> None:
     if not isinstance(q.token_map, bool):
         raise config_error("prompt.token_map", q.token_map, "must be true or false")
     check_float("prompt.token_map_lr", q.token_map_lr, 0.0, lo_open=True)
+    check_int("prompt.delta_rank", q.delta_rank, 0)
+    check_float("prompt.delta_lr", q.delta_lr, 0.0, lo_open=True)
+    if q.delta_rank and (not method.startswith("ppl") or method == "ppl_no_pretrain_prompts"):
+        raise config_error("prompt.delta_rank", q.delta_rank,
+                           "weight deltas belong to the prompt components that lifelong stages add; only the PPL "
+                           f"methods with pre-trained prompts read it, not method={method}")
     if q.token_map and not method.startswith("ppl"):
         raise config_error("prompt.token_map", q.token_map,
                            f"maps belong to prompt components; only the PPL methods read it, not method={method}")
@@ -675,6 +692,8 @@ ADDED_SETTINGS: dict[str, Any] = {
     "prompt.state_map_mix": "pool",
     "prompt.token_map": False,
     "prompt.token_map_lr": 1e-2,  # read only with token maps
+    "prompt.delta_rank": 0,
+    "prompt.delta_lr": 1e-3,  # read only with weight deltas
     "policy.state_encoder": "flat",
     "baseline.lora_targets": "attention",
     "env.libero_suite": "libero_goal",  # read only with env.suite=libero, resolved at load

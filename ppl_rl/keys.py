@@ -65,6 +65,12 @@ PROMPT_STATE_MAP = "prompt_state_map"
 #: transformer's condition MLP reads ``c + W c`` of every observation and text token ``c``
 #: (``prompt.token_map``).
 PROMPT_TOKEN_MAP = "prompt_token_map"
+#: The pool's weight deltas of the decoder layers' self-attention projections (``prompt.delta_rank``),
+#: factored: ``DOWN`` float32 ``[L, 4, D, K]`` (the components' down factors scaled by their
+#: weights), ``UP`` ``[L, 4, K, D]``; projection ``t`` of layer ``l`` reads ``W x + UP (DOWN x)``
+#: (:data:`~ppl_rl.modules.prompt_pool.DELTA_TARGETS`). ``K = 0``: no change.
+PROMPT_DELTA_DOWN = "prompt_delta_down"
+PROMPT_DELTA_UP = "prompt_delta_up"
 #: Full predicted action chunk, float32 ``[horizon, A]``.
 ACTION_CHUNK = ACTION_CHUNK_KEY
 #: Boolean ``[horizon]``: True where a window's action step is padding past the episode end.

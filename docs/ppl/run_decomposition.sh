@@ -85,9 +85,13 @@ defaults)
     [token_map]="prompt.token_map=true $copy"
     [token_map_lr3e-3]="prompt.token_map=true prompt.token_map_lr=3e-3 $copy"
     [steps4000]="train.lifelong_steps=4000 $copy"
+    # the remedy: new components that also carry rank-r changes of the self-attention's projections
+    [delta_r2]="prompt.delta_rank=2 prompt.delta_lr=1e-2 $copy"
+    [delta_r2_lr1e-3]="prompt.delta_rank=2 prompt.delta_lr=1e-3 $copy"
+    [delta_r1]="prompt.delta_rank=1 prompt.delta_lr=1e-2 $copy"
   )
   order=(base +cross_attn +cond_encoder +ffn +self_attn +state_encoder +final +backbone m_new20 lr1e-2 lr1e-1
-         lr3e-3 token_map token_map_lr3e-3 steps4000)
+         lr3e-3 token_map token_map_lr3e-3 steps4000 delta_r2 delta_r2_lr1e-3 delta_r1)
   ;;
 *) echo "unknown set $set_name; valid: flat defaults" >&2; exit 2 ;;
 esac

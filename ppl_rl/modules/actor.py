@@ -44,6 +44,8 @@ from ppl_rl.keys import (
     IS_INIT,
     PROMPT,
     PROMPT_STATE_MAP,
+    PROMPT_DELTA_DOWN,
+    PROMPT_DELTA_UP,
     PROMPT_TOKEN_MAP,
     STATE,
     STATE_HISTORY,
@@ -212,6 +214,15 @@ def draw_training_noise(batch_size: int, horizon: int, action_dim: int, num_trai
     return noise, torch.randint(0, num_train_timesteps, (batch_size,), device=device)
 
 
+def prompt_delta(td: Mapping | TensorDictBase) -> tuple[Tensor, Tensor] | None:
+    """A prompt pool's weight deltas ``(PROMPT_DELTA_DOWN, PROMPT_DELTA_UP)`` in ``td``, or ``None``
+    where it holds none."""
+    down, up = _given(td, PROMPT_DELTA_DOWN), _given(td, PROMPT_DELTA_UP)
+    if (down is None) != (up is None):
+        raise KeyError(f"give both {PROMPT_DELTA_DOWN!r} and {PROMPT_DELTA_UP!r}, or neither")
+    return None if down is None else (down, up)
+
+
 def _given(batch: Mapping | TensorDictBase, key) -> Tensor | None:
     return batch.get(key, None) if isinstance(batch, TensorDictBase) else batch.get(key)
 
@@ -378,6 +389,7 @@ class DiffusionPolicy(nn.Module):
         prompt: Tensor | None = None,
         state_map: Tensor | None = None,
         token_map: Tensor | None = None,
+        delta: tuple[Tensor, Tensor] | None = None,
     ) -> dict[str, Tensor]:
         """Denoising loss on a batch of demonstration windows.
 
@@ -389,6 +401,8 @@ class DiffusionPolicy(nn.Module):
             prompt: prefix prompts ``[B, n_cond_layers + n_layers, Lp, D]`` or ``None``.
             state_map: ``[B, S, S]`` or ``None`` (:meth:`encode_obs`).
             token_map: ``[B, D, D]`` or ``None`` (:meth:`encode_obs`).
+            delta: the self-attention weight deltas ``(down, up)``
+                (:meth:`~ppl_rl.modules.transformer.PromptDiT.forward`) or ``None``.
 
         Returns:
             ``{"loss": scalar mse, "mse_per_sample": [B] (detached), "timesteps": [B],
@@ -414,7 +428,7 @@ class DiffusionPolicy(nn.Module):
         else:
             noise, t = noise.to(x0), t.to(x0.device)
         noisy = self.noise_scheduler.add_noise(x0, noise, t)
-        pred = self.model(noisy, t, cond, prompt)
+        pred = self.model(noisy, t, cond, prompt, delta=delta)
         target = noise if c.prediction_type == "epsilon" else x0
         mse = F.mse_loss(pred, target, reduction="none").mean(dim=(1, 2))
         out = {"loss": mse.mean(), "mse_per_sample": mse.detach(), "timesteps": t}
@@ -433,6 +447,7 @@ class DiffusionPolicy(nn.Module):
         noise: Tensor | None = None,
         state_map: Tensor | None = None,
         token_map: Tensor | None = None,
+        delta: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
         """Sample an action chunk with DDIM, reusing the condition cache across steps.
 
@@ -444,6 +459,7 @@ class DiffusionPolicy(nn.Module):
                 DDIM with ``eta = 0`` draws nothing after it).
             state_map: ``[B, S, S]`` or ``None`` (:meth:`encode_obs`).
             token_map: ``[B, D, D]`` or ``None`` (:meth:`encode_obs`).
+            delta: the self-attention weight deltas ``(down, up)`` or ``None`` (:meth:`compute_loss`).
 
         Returns:
             Unnormalised actions ``[B, horizon, A]``; the chunk starts at the last observation step.
@@ -451,7 +467,7 @@ class DiffusionPolicy(nn.Module):
         c = self.config
         cond = self.encode_obs(obs, state_map, token_map)
         scheduler = self.inference_scheduler
-        cache = self.model.precompute_steps(self.model.encode_condition(cond, prompt), scheduler.timesteps)
+        cache = self.model.precompute_steps(self.model.encode_condition(cond, prompt, delta), scheduler.timesteps)
         shape = (cond.shape[0], c.horizon, c.action_dim)
         if noise is not None:
             if tuple(noise.shape) != shape:
@@ -542,7 +558,8 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         if prompt_module is not None:
             in_keys += [k for k in getattr(prompt_module, "in_keys", []) if k not in in_keys]
         elif use_prompt:
-            in_keys += [PROMPT, PROMPT_STATE_MAP, PROMPT_TOKEN_MAP]  # optional: used when present
+            in_keys += [PROMPT, PROMPT_STATE_MAP, PROMPT_TOKEN_MAP,  # optional: used when present
+                        PROMPT_DELTA_DOWN, PROMPT_DELTA_UP]
         self.in_keys = in_keys + [EPISODE_SEED, EPISODE_STEP]  # optional: the episodes' noise streams
         self.out_keys = [ACTION_CHUNK]
         self.generator = None if seed is None else torch.Generator(device=policy.device).manual_seed(seed)
@@ -587,13 +604,13 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         if pad:
             sub = sub[torch.cat([torch.arange(n), torch.zeros(pad, dtype=torch.long)])]
         sub = sub.clone(False)
-        maps = {"prompt": None, "state_map": None, "token_map": None}
+        maps = {"prompt": None, "state_map": None, "token_map": None, "delta": None}
         if self.prompt_module is not None:
             sub = self.prompt_module(sub)
         if self.prompt_module is not None or self.use_prompt:
             # A prompt module may legitimately write no prompt (a skill learned without prompts).
             maps = {"prompt": sub.get(PROMPT, None), "state_map": sub.get(PROMPT_STATE_MAP, None),
-                    "token_map": sub.get(PROMPT_TOKEN_MAP, None)}
+                    "token_map": sub.get(PROMPT_TOKEN_MAP, None), "delta": prompt_delta(sub)}
         chunk = self.policy.predict_chunk(sub, noise=noise, **maps)[:n]
         tensordict.set(ACTION_CHUNK, chunk.reshape(*batch_shape, c.horizon, c.action_dim))
         return tensordict

@@ -33,8 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["PROMPT_PLACEMENTS", "CrossAttention", "PrefixSelfAttention", "prefix_causal_mask", "prepend_prefix",
-           "projection_rms"]
+__all__ = ["PROMPT_PLACEMENTS", "CrossAttention", "LayerDelta", "PrefixSelfAttention", "prefix_causal_mask",
+           "prepend_prefix", "project", "projection_rms"]
 
 #: Where a prefix prompt joins the attention (module docstring).
 PROMPT_PLACEMENTS = ("pre_proj", "post_proj", "pre_proj_raw")
@@ -96,9 +96,29 @@ def _merge_heads(x: Tensor) -> Tensor:
     return x.transpose(1, 2).reshape(b, n, h * dh)
 
 
-def _prefix_kv(attn: nn.Module, prompt: Tensor | None) -> tuple[Tensor, Tensor] | None:
+#: A layer's weight delta: ``(down [B, 4, D, K], up [B, 4, K, D])`` for the query, key, value and
+#: output projections (:data:`~ppl_rl.modules.prompt_pool.DELTA_TARGETS`), or ``None``.
+LayerDelta = tuple[Tensor, Tensor] | None
+
+
+def project(linear: nn.Linear, x: Tensor, delta: LayerDelta = None, target: int = 0) -> Tensor:
+    """``linear(x)`` for ``x [B, N, D]``, plus ``up_t (down_t x)`` of a per-sample weight delta
+    (projection ``target`` of ``delta``). Per-sample batched products: a sample's result does not
+    depend on the factors of the others."""
+    out = linear(x)
+    if delta is None:
+        return out
+    down, up = delta
+    if x.shape[0] != down.shape[0]:
+        x = x.expand(down.shape[0], *x.shape[1:])
+        out = out.expand(down.shape[0], *out.shape[1:])
+    return out + torch.bmm(torch.bmm(x, down[:, target]), up[:, target])
+
+
+def _prefix_kv(attn: nn.Module, prompt: Tensor | None, delta: LayerDelta = None) -> tuple[Tensor, Tensor] | None:
     """Per-head prefix keys and values ``([B, H, Lp/2, Dh], [B, H, Lp/2, Dh])`` of a layer prompt
-    ``[B, Lp, D]`` for ``attn`` (its projections, norm and placement), or ``None`` without one."""
+    ``[B, Lp, D]`` for ``attn`` (its projections, with their weight delta, norm and placement), or
+    ``None`` without one."""
     if prompt is None or prompt.shape[-2] == 0:
         return None
     if prompt.dim() != 3 or prompt.shape[-1] != attn.embed_dim:
@@ -114,8 +134,8 @@ def _prefix_kv(attn: nn.Module, prompt: Tensor | None) -> tuple[Tensor, Tensor] 
     # Contiguous halves: for a strided input torch's matmul picks its kernel by whether the
     # weight requires grad (even under no_grad), so a skill learned with a trainable backbone
     # would act on other bits once a later stage froze it.
-    return (_split_heads(attn.k_proj(prompt[:, :half].contiguous()), attn.n_heads),
-            _split_heads(attn.v_proj(prompt[:, half:].contiguous()), attn.n_heads))
+    return (_split_heads(project(attn.k_proj, prompt[:, :half].contiguous(), delta, 1), attn.n_heads),
+            _split_heads(project(attn.v_proj, prompt[:, half:].contiguous(), delta, 2), attn.n_heads))
 
 
 def prepend_prefix(k: Tensor, v: Tensor, prefix_kv: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor, int]:
@@ -189,23 +209,26 @@ class PrefixSelfAttention(nn.Module):
             self._mask_cache[key] = mask
         return mask
 
-    def project_prompt(self, prompt: Tensor | None) -> tuple[Tensor, Tensor] | None:
+    def project_prompt(self, prompt: Tensor | None, delta: LayerDelta = None) -> tuple[Tensor, Tensor] | None:
         """Project a layer prompt ``[B, Lp, D]`` into per-head prefix keys and values (for
         ``post_proj``, split the prompt into them: it is already keys and values).
 
         Args:
             prompt: the layer's prompt, or ``None`` / ``Lp = 0`` for no prompt.
+            delta: the layer's weight delta (:data:`LayerDelta`), applied with the key and value
+                projections, or ``None``.
 
         Returns:
             ``(p_k, p_v)``, each ``[B, H, Lp/2, D/H]``, or ``None`` when there is no prompt.
         """
-        return _prefix_kv(self, prompt)
+        return _prefix_kv(self, prompt, delta)
 
     def forward(
         self,
         x: Tensor,
         prompt: Tensor | None = None,
         prompt_kv: tuple[Tensor, Tensor] | None = None,
+        delta: LayerDelta = None,
     ) -> Tensor:
         """Attend action tokens to ``[prefix; tokens]``.
 
@@ -214,6 +237,8 @@ class PrefixSelfAttention(nn.Module):
             prompt: the layer's raw prompt ``[B, Lp, D]`` (projected here), or ``None``.
             prompt_kv: already projected prefix ``(p_k, p_v)`` from :meth:`project_prompt`
                 (the per-chunk cache); takes precedence over ``prompt``.
+            delta: per-sample weight delta of the four projections (:data:`LayerDelta`), or
+                ``None``.
 
         Returns:
             ``[B, T, D]``.
@@ -222,10 +247,10 @@ class PrefixSelfAttention(nn.Module):
             raise ValueError(f"x must be [B, T, {self.embed_dim}], got {tuple(x.shape)}")
         b, t, _ = x.shape
         if prompt_kv is None:
-            prompt_kv = self.project_prompt(prompt)
-        q = _split_heads(self.q_proj(x), self.n_heads)
-        k = _split_heads(self.k_proj(x), self.n_heads)
-        v = _split_heads(self.v_proj(x), self.n_heads)
+            prompt_kv = self.project_prompt(prompt, delta)
+        q = _split_heads(project(self.q_proj, x, delta, 0), self.n_heads)
+        k = _split_heads(project(self.k_proj, x, delta, 1), self.n_heads)
+        v = _split_heads(project(self.v_proj, x, delta, 2), self.n_heads)
         k, v, n_prefix = prepend_prefix(k, v, prompt_kv)
         dropout_p = self.dropout if self.training else 0.0
         if n_prefix == 0 and self.causal:
@@ -237,7 +262,7 @@ class PrefixSelfAttention(nn.Module):
             # from early tokens, so the prefix-aware mask is built explicitly.
             mask = self._mask(t, n_prefix, q.dtype, x.device)
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p)
-        return self.out_proj(_merge_heads(out))
+        return project(self.out_proj, _merge_heads(out), delta, 3)
 
 
 class CrossAttention(nn.Module):

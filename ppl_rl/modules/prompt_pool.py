@@ -20,6 +20,19 @@ With ``token_dim > 0`` every component also carries a map of the condition token
 (:data:`~ppl_rl.keys.PROMPT_TOKEN_MAP`). A new skill's components can then change what a token
 means to the frozen condition MLP and cross-attention, which a state map (before the encoder) and a
 prompt (on the action tokens) cannot.
+
+With ``delta_rank = r > 0`` every component that :meth:`PrimitivePromptPool.expand` adds also
+carries a low-rank change of the decoder layers' self-attention projections: for each layer ``l``
+and each projection ``t`` (query, key, value, output) factors ``DA_m in R^{r x D}`` (random) and
+``DB_m in R^{D x r}`` (zero at creation). A sample's change of ``W_t^l`` is
+``Delta W = sum_m alpha_m DB_m DA_m`` over the components of its own stage (the newest chunk in its
+scope): a prefix only adds keys and values to attend to, a weight change alters what the layer
+computes from a token, which the decomposition of docs/PPL.md (section 5) found a new skill needs.
+The pool writes it in factored form, ``PROMPT_DELTA_DOWN`` ``[..., L, 4, D, K]`` (the ``DA_m^T``
+scaled by ``alpha_m``) and ``PROMPT_DELTA_UP`` ``[..., L, 4, K, D]`` (the ``DB_m^T``), ``K = n r``
+for a stage of ``n`` components (``K = 0`` when no sample of the batch has one): the projection of
+``x`` becomes ``W x + DB (alpha DA x)``. The first chunk (pre-training) carries none, and an old
+skill's change is built from its own chunk's frozen factors only, so scoped BWT stays exactly 0.
 """
 
 from __future__ import annotations
@@ -35,7 +48,16 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_STATE_MAP, PROMPT_TOKEN_MAP, PROMPT_WEIGHTS, SKILL_ID
+from ppl_rl.keys import (
+    PROMPT,
+    PROMPT_DELTA_DOWN,
+    PROMPT_DELTA_UP,
+    PROMPT_QUERY,
+    PROMPT_STATE_MAP,
+    PROMPT_TOKEN_MAP,
+    PROMPT_WEIGHTS,
+    SKILL_ID,
+)
 from ppl_rl.seeds import POOL_SEED_FACTOR
 
 POOL_MODES = ("open", "scoped")
@@ -45,6 +67,12 @@ POOL_MODES = ("open", "scoped")
 STATE_MAP_MIXES = ("pool", "own")
 #: Initialisations of an expansion's components (:meth:`PrimitivePromptPool.expand`).
 NEW_COMPONENT_INITS = ("random", "query")
+#: The projections of a self-attention that a component's weight delta changes, in the order of
+#: dimension 2 of ``PROMPT_DELTA_DOWN`` / ``PROMPT_DELTA_UP``.
+DELTA_TARGETS = ("q_proj", "k_proj", "v_proj", "out_proj")
+#: Offset of the weight deltas' random stream from the prompts' (the prompts' draws stay those of
+#: a pool without deltas).
+_DELTA_SEED_OFFSET = 1_000_003
 
 
 def split_prompt(prompt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -136,6 +164,11 @@ class PrimitivePromptPool(TensorDictModuleBase):
         token_dim: ``D > 0`` gives every component a map of the condition tokens ``T_m [D, D]``,
             zero at creation (``T``, one entry per chunk), mixed as the state maps are
             (``state_map_mix``). Default 0: none.
+        delta_rank: ``r > 0`` gives every component added by :meth:`expand` a rank-``r`` change
+            of the self-attention projections of ``delta_layers`` decoder layers of width
+            ``embed_dim`` (module docstring; ``DA`` and ``DB``, keyed by chunk index). Mixed over
+            the components of a sample's own stage, whatever ``state_map_mix``. Default 0: none.
+        delta_layers: decoder layers the weight deltas change (required with ``delta_rank``).
 
     Example:
         >>> import torch
@@ -164,8 +197,14 @@ class PrimitivePromptPool(TensorDictModuleBase):
         state_dim: int = 0,
         state_map_mix: str = "pool",
         token_dim: int = 0,
+        delta_rank: int = 0,
+        delta_layers: int = 0,
     ) -> None:
         super().__init__()
+        if int(delta_rank) < 0 or int(delta_layers) < 0 or (int(delta_rank) > 0) != (int(delta_layers) > 0):
+            raise ValueError("PrimitivePromptPool: delta_rank and delta_layers must both be > 0 (weight deltas) "
+                             f"or both 0, got delta_rank={delta_rank}, delta_layers={delta_layers}")
+        self.delta_rank, self.delta_layers = int(delta_rank), int(delta_layers)
         if int(token_dim) < 0:
             raise ValueError(f"PrimitivePromptPool: token_dim must be >= 0, got {token_dim}")
         self.token_dim = int(token_dim)
@@ -194,7 +233,8 @@ class PrimitivePromptPool(TensorDictModuleBase):
         self.scope_key = scope_key
         self.in_keys = [PROMPT_QUERY]
         self.out_keys = ([PROMPT, PROMPT_WEIGHTS] + ([PROMPT_STATE_MAP] if self.state_dim else [])
-                         + ([PROMPT_TOKEN_MAP] if self.token_dim else []))
+                         + ([PROMPT_TOKEN_MAP] if self.token_dim else [])
+                         + ([PROMPT_DELTA_DOWN, PROMPT_DELTA_UP] if self.delta_rank else []))
         self.seed = int(seed)
         self.P = nn.ParameterList()
         self.K = nn.ParameterList()
@@ -203,10 +243,14 @@ class PrimitivePromptPool(TensorDictModuleBase):
         self.O = nn.ParameterList()
         #: Condition-token maps per chunk (empty without ``token_dim``).
         self.T = nn.ParameterList()
+        #: Weight-delta factors by chunk index (``str(i)``), only for the chunks that carry them:
+        #: ``DA[i]`` ``[n, L, 4, r, D]``, ``DB[i]`` ``[n, L, 4, D, r]``.
+        self.DA = nn.ParameterDict()
+        self.DB = nn.ParameterDict()
         #: skill (int id or instruction string) -> number of components when it was registered.
         self.skills: dict[int | str, int] = {}
         self.mode = mode
-        self.expand(n_components)
+        self.expand(n_components, weight_delta=False)
 
     # ------------------------------------------------------------------ structure
     @property
@@ -251,7 +295,8 @@ class PrimitivePromptPool(TensorDictModuleBase):
         a = orthogonal_rows(n, self.query_dim, existing(self.A), g)
         return p.reshape(n, self.n_layers, self.prompt_length, self.embed_dim), k, a
 
-    def expand(self, n: int, prompt_init_std: float | None = None, query: torch.Tensor | None = None) -> None:
+    def expand(self, n: int, prompt_init_std: float | None = None, query: torch.Tensor | None = None,
+               weight_delta: bool = True) -> None:
         """Appends a chunk of ``n`` components.
 
         By default (``query=None``) P, K and A are random and orthogonal to the existing ones
@@ -261,6 +306,10 @@ class PrimitivePromptPool(TensorDictModuleBase):
         of the skill the chunk is for, each new ``K_m`` starts at ``query * A_m`` (A still random
         orthogonal), so that ``alpha_m = 1`` at that query, and each ``P_m`` at zero, so that the
         mixed prompt, hence the policy, is at first the one before the expansion.
+
+        With ``delta_rank`` and ``weight_delta`` (default) the chunk carries weight-delta
+        factors (``DA`` random at std ``1/sqrt(D)``, ``DB`` zero: the policy is at first the one
+        before the expansion); every chunk that carries them has the same size.
 
         New parameters are trainable; call :meth:`freeze_old` to freeze the others. Build the
         optimiser after expanding (new parameters are not in an existing optimiser).
@@ -287,6 +336,17 @@ class PrimitivePromptPool(TensorDictModuleBase):
             self.O.append(nn.Parameter(torch.zeros(int(n), self.state_dim, self.state_dim, device=device)))
         if self.token_dim:
             self.T.append(nn.Parameter(torch.zeros(int(n), self.token_dim, self.token_dim, device=device)))
+        if self.delta_rank and weight_delta:
+            sizes = {self.DA[k].shape[0] for k in self.DA}
+            if sizes and sizes != {int(n)}:
+                raise ValueError(f"PrimitivePromptPool.expand: chunks with weight deltas must all have the same "
+                                 f"size, got {int(n)} after {sorted(sizes)}")
+            chunk = len(self.P) - 1
+            g = torch.Generator().manual_seed(self.seed * POOL_SEED_FACTOR + _DELTA_SEED_OFFSET + chunk)
+            shape = (int(n), self.delta_layers, len(DELTA_TARGETS))
+            da = torch.randn(*shape, self.delta_rank, self.embed_dim, generator=g) / self.embed_dim**0.5
+            self.DA[str(chunk)] = nn.Parameter(da.to(device))
+            self.DB[str(chunk)] = nn.Parameter(torch.zeros(*shape, self.embed_dim, self.delta_rank, device=device))
 
     @property
     def map_names(self) -> tuple[str, ...]:
@@ -304,12 +364,24 @@ class PrimitivePromptPool(TensorDictModuleBase):
         pre-training."""
         return [p for n in self.map_names for p in getattr(self, n)]
 
+    def delta_parameters(self) -> list[nn.Parameter]:
+        """Every chunk's weight-delta factors (``DA``, ``DB``)."""
+        return list(self.DA.values()) + list(self.DB.values())
+
+    @property
+    def delta_chunks(self) -> list[int]:
+        """Indices of the chunks that carry weight deltas."""
+        return sorted(int(k) for k in self.DA)
+
     def freeze_old(self) -> None:
-        """Freezes every chunk but the newest (its P, K, A and maps stay trainable)."""
+        """Freezes every chunk but the newest (its P, K, A, maps and weight deltas stay trainable)."""
         last = len(self.P) - 1
         for plist in self.chunk_lists:
             for i, param in enumerate(plist):
                 param.requires_grad_(i == last)
+        for pdict in (self.DA, self.DB):
+            for key, param in pdict.items():
+                param.requires_grad_(int(key) == last)
 
     def unfreeze_all(self) -> None:
         """Makes every component trainable again (joint pre-training)."""
@@ -344,8 +416,9 @@ class PrimitivePromptPool(TensorDictModuleBase):
 
     def chunks_in_scope(self, skill: int | str) -> int:
         """How many chunks (``P[i]``, ``K[i]``, ``A[i]``, ``O[i]``, in order) ``skill``'s scoped
-        prompt reads: the entries of the state dict that can change its prompt (and state map) are
-        ``P.<i>``, ``K.<i>``, ``A.<i>`` and ``O.<i>`` for ``i`` below this number."""
+        prompt reads: the entries of the state dict that can change its prompt, maps and weight
+        deltas are ``P.<i>``, ``K.<i>``, ``A.<i>``, ``O.<i>``, ``T.<i>``, ``DA.<i>`` and ``DB.<i>``
+        for ``i`` below this number."""
         scope, total, n_chunks = self.scope(skill), 0, 0
         for size in self.chunk_sizes:
             if total >= scope:
@@ -433,10 +506,55 @@ class PrimitivePromptPool(TensorDictModuleBase):
                 maps = {name: maps[name].index_copy(0, idx, maps_n[name]) for name in maps}
         out = {PROMPT: prompt.reshape(*lead, self.n_layers, self.prompt_length, self.embed_dim),
                PROMPT_WEIGHTS: alpha.reshape(*lead, m)}
+        if self.delta_rank:
+            own = ([len(self.P) - 1] * q.shape[0] if mode == "open"
+                   else [self._chunk_of_scope(n) for n in self._scopes(skill, q.shape[0])])
+            down, up = self._deltas(alpha, own)
+            out[PROMPT_DELTA_DOWN] = down.reshape(*lead, *down.shape[1:])
+            out[PROMPT_DELTA_UP] = up.reshape(*lead, *up.shape[1:])
         for name, key in (("O", PROMPT_STATE_MAP), ("T", PROMPT_TOKEN_MAP)):
             if name in maps:
                 out[key] = maps[name].reshape(*lead, *shapes[name])
         return out
+
+    def _chunk_of_scope(self, n: int) -> int:
+        """Index of the newest chunk among the first ``n`` components (a skill's own stage)."""
+        total = 0
+        for i, size in enumerate(self.chunk_sizes):
+            total += size
+            if total >= n:
+                return i
+        return len(self.P) - 1
+
+    def _deltas(self, alpha: torch.Tensor, own: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample weight-delta factors (``[B, L, 4, D, K]``, ``[B, L, 4, K, D]``) of each
+        sample's own chunk ``own[b]``, its components' factors scaled by its weights ``alpha``
+        (elementwise, so a sample's factors are the same bits in any batch); zero for a sample
+        whose own chunk carries none, ``K = 0`` when no sample's does."""
+        b, lt = alpha.shape[0], (self.delta_layers, len(DELTA_TARGETS))
+        sizes = [self.DA[k].shape[0] for k in self.DA]
+        kk = (sizes[0] * self.delta_rank) if sizes and any(str(c) in self.DA for c in own) else 0
+        down = alpha.new_zeros(b, *lt, self.embed_dim, kk)
+        up = alpha.new_zeros(b, *lt, kk, self.embed_dim)
+        if not kk:
+            return down, up
+        starts = [0]
+        for size in self.chunk_sizes:
+            starts.append(starts[-1] + size)
+        for c in sorted(set(own)):
+            if str(c) not in self.DA:
+                continue
+            idx = torch.tensor([i for i, o in enumerate(own) if o == c], device=alpha.device)
+            da, db = self.DA[str(c)], self.DB[str(c)]  # [n, L, 4, r, D], [n, L, 4, D, r]
+            n = da.shape[0]
+            a = alpha[idx, starts[c]: starts[c] + n]  # [b_c, n]
+            # [b_c, n, L, 4, r, D] -> [b_c, L, 4, D, n, r] -> [b_c, L, 4, D, n r]
+            d = (a[:, :, None, None, None, None] * da).permute(0, 2, 3, 5, 1, 4).reshape(len(idx), *lt,
+                                                                                         self.embed_dim, kk)
+            u = db.permute(1, 2, 0, 4, 3).reshape(*lt, kk, self.embed_dim)  # [L, 4, n r, D]
+            down = down.index_copy(0, idx, d)
+            up = up.index_copy(0, idx, u.unsqueeze(0).expand(len(idx), *u.shape))
+        return down, up
 
     def _scopes(self, skill: Any, batch: int) -> list[int]:
         if skill is None:
@@ -522,6 +640,14 @@ class PrimitivePromptPool(TensorDictModuleBase):
                     for i in range(len(sizes))
                 )
                 setattr(self, name, plist)
+        for name in ("DA", "DB"):
+            saved = sorted(int(k[len(f"{prefix}{name}."):]) for k in state_dict
+                           if k.startswith(f"{prefix}{name}.") and k[len(f"{prefix}{name}."):].isdigit())
+            if self.delta_rank and saved != sorted(int(k) for k in getattr(self, name)):
+                device = self.P[0].device
+                setattr(self, name, nn.ParameterDict({
+                    str(i): nn.Parameter(torch.empty_like(state_dict[f"{prefix}{name}.{i}"], device=device))
+                    for i in saved}))
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
@@ -533,6 +659,7 @@ class PrimitivePromptPool(TensorDictModuleBase):
             f"skills={len(self.skills)}"
             + (f", state_dim={self.state_dim}" if self.state_dim else "")
             + (f", token_dim={self.token_dim}" if self.token_dim else "")
+            + (f", delta_rank={self.delta_rank}, delta_chunks={self.delta_chunks}" if self.delta_rank else "")
         )
 
 

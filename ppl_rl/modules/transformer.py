@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ppl_rl.modules.attention import CrossAttention, PrefixSelfAttention, prepend_prefix
+from ppl_rl.modules.attention import CrossAttention, LayerDelta, PrefixSelfAttention, prepend_prefix
 from ppl_rl.modules.moe import FeedForward, MoEFeedForward
 
 #: What a layer's prompt prefixes: the self-attention only, or the self- and cross-attention.
@@ -117,6 +117,7 @@ class DiTDecoderLayer(nn.Module):
         memory_kv: tuple[Tensor, Tensor],
         prompt: Tensor | None = None,
         prompt_kv: tuple[Tensor, Tensor] | None = None,
+        delta: LayerDelta = None,
     ) -> Tensor:
         """One layer over action tokens ``x [B, T, D]``.
 
@@ -125,8 +126,10 @@ class DiTDecoderLayer(nn.Module):
             memory_kv: projected condition keys/values of this layer's cross-attention.
             prompt: this layer's raw prompt ``[B, Lp, D]`` or ``None``.
             prompt_kv: this layer's projected prompt (takes precedence over ``prompt``).
+            delta: weight delta of the self-attention's projections
+                (:data:`~ppl_rl.modules.attention.LayerDelta`) or ``None``.
         """
-        x = x + self._drop(self.self_attn(self.norm1(x), prompt=prompt, prompt_kv=prompt_kv))
+        x = x + self._drop(self.self_attn(self.norm1(x), prompt=prompt, prompt_kv=prompt_kv, delta=delta))
         x = x + self._drop(self.cross_attn(self.norm2(x), memory_kv=memory_kv))
         return x + self._drop(self.ffn(self.norm3(x)))
 
@@ -187,6 +190,7 @@ class ConditionCache:
             diffusion-step token is added per step).
         prompt_kv: per layer, the projected prefix keys/values ``[B, H, Lp/2, Dh]`` or ``None``.
         batch_size: ``B``.
+        deltas: per decoder layer, the self-attention's weight delta or ``None``.
         step_kv: optional table ``{diffusion step: per-layer (k, v) [1, H, 1, Dh]}`` of the
             diffusion-step token, filled by :meth:`PromptDiT.precompute_steps` for the sampler's
             steps (one batched pass instead of one small pass per step).
@@ -196,6 +200,7 @@ class ConditionCache:
     prompt_kv: list[tuple[Tensor, Tensor] | None]
     batch_size: int
     step_kv: dict[int, list[tuple[Tensor, Tensor]]] | None = None
+    deltas: list[LayerDelta] | None = None
 
 
 class PromptDiT(nn.Module):
@@ -339,6 +344,21 @@ class PromptDiT(nn.Module):
         prompts = list(prompt.unbind(dim=1))
         return prompts[: self.n_cond_layers], prompts[self.n_cond_layers :]
 
+    def _layer_deltas(self, delta: tuple[Tensor, Tensor] | None, batch: int) -> list[LayerDelta]:
+        """Per decoder layer, ``(down [B, 4, D, K], up [B, 4, K, D])`` of a weight delta
+        ``(down [B, n_layers, 4, D, K], up [B, n_layers, 4, K, D])``; ``None`` each without one
+        (or with ``K = 0``)."""
+        if delta is None or delta[0].shape[-1] == 0:
+            return [None] * self.n_layers
+        down, up = delta
+        d, n = self.embed_dim, self.n_layers
+        k = down.shape[-1]
+        if (down.dim() != 5 or down.shape[1:4] != (n, 4, d) or down.shape[0] != batch
+                or tuple(up.shape) != (batch, n, 4, k, d)):
+            raise ValueError(f"weight delta must be ([B={batch}, {n}, 4, {d}, K], [B, {n}, 4, K, {d}]), "
+                             f"got {tuple(down.shape)} and {tuple(up.shape)}")
+        return [(down[:, i], up[:, i]) for i in range(n)]
+
     def _encode_tokens(self, memory: Tensor, prompts: list[Tensor | None]) -> Tensor:
         """The condition layers over the (MLP-encoded) observation/text tokens."""
         for layer, p in zip(self.cond_layers, prompts):
@@ -379,19 +399,21 @@ class PromptDiT(nn.Module):
     def _step_token(self, timestep: Tensor) -> Tensor:
         return self.cond_encoder(self._drop(self.time_emb(timestep)[:, None] + self.cond_pos_emb[:, :1]))
 
-    def _decode(self, x: Tensor, memory_kv, prompts=None, prompt_kv=None) -> Tensor:
+    def _decode(self, x: Tensor, memory_kv, prompts=None, prompt_kv=None, deltas=None) -> Tensor:
         for i, layer in enumerate(self.layers):
             x = layer(
                 x,
                 memory_kv=memory_kv[i],
                 prompt=None if prompts is None else prompts[i],
                 prompt_kv=None if prompt_kv is None else prompt_kv[i],
+                delta=None if deltas is None else deltas[i],
             )
         return self.head(self.ln_f(x))
 
     # ------------------------------------------------------------------ API
     def forward(
-        self, sample: Tensor, timestep: Tensor | int, cond: Tensor, prompt: Tensor | None = None
+        self, sample: Tensor, timestep: Tensor | int, cond: Tensor, prompt: Tensor | None = None,
+        delta: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
         """Predict the noise of ``sample`` (uncached path).
 
@@ -400,6 +422,9 @@ class PromptDiT(nn.Module):
             timestep: diffusion step, scalar or ``[B]``.
             cond: observation/text condition tokens ``[B, Tc, D]``.
             prompt: prefix prompts ``[B, n_prompt_layers, Lp, D]`` (or batch 1, broadcast), or ``None``.
+            delta: weight deltas of the decoder layers' self-attention projections,
+                ``(down [B, n_layers, 4, D, K], up [B, n_layers, 4, K, D])``
+                (:data:`~ppl_rl.keys.PROMPT_DELTA_DOWN`), or ``None``.
 
         Returns:
             Predicted noise ``[B, T, A]``.
@@ -415,14 +440,17 @@ class PromptDiT(nn.Module):
         memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
         prompts, cross = self._split_targets(prompts)
         memory_kv = self._prefixed_memory(memory_kv, cross)
-        return self._decode(self._embed_actions(sample), memory_kv, prompts=prompts)
+        return self._decode(self._embed_actions(sample), memory_kv, prompts=prompts,
+                            deltas=self._layer_deltas(delta, b))
 
-    def encode_condition(self, cond: Tensor, prompt: Tensor | None = None) -> ConditionCache:
+    def encode_condition(self, cond: Tensor, prompt: Tensor | None = None,
+                         delta: tuple[Tensor, Tensor] | None = None) -> ConditionCache:
         """Encode what depends on the observation only, once per action chunk.
 
         Args:
             cond: observation/text condition tokens ``[B, Tc, D]``.
             prompt: prefix prompts ``[B, n_prompt_layers, Lp, D]`` or ``None``.
+            delta: weight deltas (:meth:`forward`) or ``None``.
 
         Returns:
             A :class:`ConditionCache` for :meth:`denoise`.
@@ -435,8 +463,9 @@ class PromptDiT(nn.Module):
         memory_kv = [layer.cross_attn.project_memory(memory) for layer in self.layers]
         prompts, cross = self._split_targets(prompts)
         memory_kv = self._prefixed_memory(memory_kv, cross)
-        prompt_kv = [layer.self_attn.project_prompt(p) for layer, p in zip(self.layers, prompts)]
-        return ConditionCache(memory_kv=memory_kv, prompt_kv=prompt_kv, batch_size=b)
+        deltas = self._layer_deltas(delta, b)
+        prompt_kv = [layer.self_attn.project_prompt(p, d) for layer, p, d in zip(self.layers, prompts, deltas)]
+        return ConditionCache(memory_kv=memory_kv, prompt_kv=prompt_kv, batch_size=b, deltas=deltas)
 
     def denoise(self, sample: Tensor, timestep: Tensor | int, cache: ConditionCache) -> Tensor:
         """Predict the noise of ``sample`` reusing a per-chunk :class:`ConditionCache`.
@@ -463,7 +492,7 @@ class PromptDiT(nn.Module):
             if k_t.shape[0] != b:
                 k_t, v_t = k_t.expand(b, -1, -1, -1), v_t.expand(b, -1, -1, -1)
             memory_kv.append((torch.cat([k_t, k], dim=2), torch.cat([v_t, v], dim=2)))
-        return self._decode(self._embed_actions(sample), memory_kv, prompt_kv=cache.prompt_kv)
+        return self._decode(self._embed_actions(sample), memory_kv, prompt_kv=cache.prompt_kv, deltas=cache.deltas)
 
     def precompute_steps(self, cache: ConditionCache, timesteps: Tensor) -> ConditionCache:
         """Fill ``cache.step_kv`` for the scalar diffusion steps ``timesteps`` (e.g. the DDIM steps).

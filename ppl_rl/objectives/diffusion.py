@@ -23,7 +23,7 @@ from ppl_rl.keys import (
     STATE_HISTORY,
     TEXT_EMBEDDING,
 )
-from ppl_rl.modules.actor import DiffusionPolicy
+from ppl_rl.modules.actor import DiffusionPolicy, prompt_delta
 
 __all__ = ["DiffusionLoss"]
 
@@ -159,9 +159,11 @@ class DiffusionLoss(LossModule):
         for key in (DIFFUSION_NOISE, DIFFUSION_TIMESTEP):  # drawn by the caller (data-parallel training)
             if key in tensordict.keys(True):
                 batch[key] = tensordict.get(key)
-        # A prompt pool with maps writes them beside the prompt (prompt.state_map, prompt.token_map).
+        # A prompt pool with maps writes them beside the prompt (prompt.state_map, prompt.token_map,
+        # prompt.delta_rank).
         out = self.policy.compute_loss(batch, prompt=prompt, state_map=tensordict.get(PROMPT_STATE_MAP, None),
-                                       token_map=tensordict.get(PROMPT_TOKEN_MAP, None))
+                                       token_map=tensordict.get(PROMPT_TOKEN_MAP, None),
+                                       delta=prompt_delta(tensordict))
 
         result = {"loss_diffusion": out["loss"]}
         if "moe_balance" in out:

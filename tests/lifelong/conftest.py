@@ -60,7 +60,9 @@ FAST = [
 ]
 #: Methods whose fast runs copy the pre-training of another's (same pre-training family): it
 #: is the same computation, run once.
-PRETRAIN_FROM = {"er": "lora"}
+PRETRAIN_FROM = {"er": "lora", "ppl_delta": "ppl"}
+#: Fast runs of a method with other lifelong settings, by name: (method, overrides).
+VARIANTS = {"ppl_delta": ("ppl", ["prompt.delta_rank=2", "prompt.delta_lr=1e-2"])}
 
 
 def comparable(results: dict) -> dict:
@@ -200,7 +202,8 @@ class FastRuns:
 
     def args(self, method: str, run_dir: Path | None = None) -> list[str]:
         """The overrides of a fast run of ``method`` in ``run_dir`` (default ``<root>/<method>``)."""
-        args = [*FAST, f"method={method}", f"run_dir={run_dir or self.root / method}"]
+        base, extra = VARIANTS.get(method, (method, []))
+        args = [*FAST, f"method={base}", *extra, f"run_dir={run_dir or self.root / method}"]
         if method in PRETRAIN_FROM:
             args.append(f"pretrain_from={self.root / PRETRAIN_FROM[method]}")
         return args

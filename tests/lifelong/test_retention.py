@@ -46,9 +46,12 @@ def _restored(fast, method: str):
     return exp, strategy, results
 
 
-@pytest.mark.parametrize(("method", "mode"), [("ppl", "scoped"), ("lora", "open")])
+@pytest.mark.parametrize(("method", "mode"), [("ppl", "scoped"), ("lora", "open"), ("ppl_delta", "scoped")])
 def test_old_skills_replay_exactly_after_the_last_stage(fast, method, mode):
+    # ppl_delta: PPL whose new components also carry self-attention weight deltas (prompt.delta_rank).
     exp, strategy, results = _restored(fast, method)
+    if method == "ppl_delta":  # the deltas were trained: the old lifelong skill's is not zero
+        assert strategy.pool.delta_chunks == [1, 2] and strategy.pool.DB["1"].abs().sum() > 0
     assert mode == strategy.learn_mode
     learned = entries_when_learned(results)
     last = results["skills"]["lifelong"][-1]

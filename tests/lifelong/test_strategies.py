@@ -483,3 +483,25 @@ def test_condition_layers_take_prompts_and_lora_and_freeze_with_the_backbone():
     assert any("cond_layers.0.self_attn.q_proj" in n for n in with_grad), trainable
     with pytest.raises(Exception, match="policy.n_cond_layers"):
         load_config(["method=ppl_xattn", "policy.n_cond_layers=1"])
+
+
+def test_weight_deltas_train_with_the_new_components_at_their_own_rate():
+    # prompt.delta_rank: a stage's new components carry self-attention weight deltas; the stage
+    # trains exactly them beside the prompts (DB starts at zero, so DA has no gradient yet), at
+    # prompt.delta_lr; pre-training has none.
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=2", "prompt.delta_lr=5e-4"])
+    s = make_strategy(cfg, S, A, DT, _stats())
+    s.setup_pretrain()
+    assert s.pool.delta_chunks == []
+    s.register_skill("grasp_cube", 0)
+    groups = s.setup_stage(1, "grasp_banana", 4)
+    assert s.pool.delta_chunks == [1]
+    with_grad, trainable = _grads(s, cfg, groups)
+    assert trainable == NEWEST | {"pool.DA.1", "pool.DB.1"}
+    assert with_grad == NEWEST | {"pool.DB.1"}
+    (delta_group,) = [g for g in groups if any(p is s.pool.DB["1"] for p in g["params"])]
+    assert delta_group["lr"] == 5e-4 and len(delta_group["params"]) == 2
+    for bad in (["method=lora", "prompt.delta_rank=2"], ["method=ppl_no_pretrain_prompts", "prompt.delta_rank=2"],
+                ["method=ppl", "prompt.delta_rank=-1"]):
+        with pytest.raises(Exception, match="prompt.delta_rank"):
+            load_config(bad)

@@ -9,7 +9,16 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 
-from ppl_rl.keys import PROMPT, PROMPT_QUERY, PROMPT_STATE_MAP, PROMPT_TOKEN_MAP, PROMPT_WEIGHTS, SKILL_ID
+from ppl_rl.keys import (
+    PROMPT,
+    PROMPT_DELTA_DOWN,
+    PROMPT_DELTA_UP,
+    PROMPT_QUERY,
+    PROMPT_STATE_MAP,
+    PROMPT_TOKEN_MAP,
+    PROMPT_WEIGHTS,
+    SKILL_ID,
+)
 from ppl_rl.modules.prompt_pool import PrimitivePromptPool, orthogonal_rows, split_prompt
 
 L, LP, D, DQ = 2, 4, 8, 12
@@ -327,3 +336,55 @@ def test_token_maps_mix_like_state_maps_and_keep_old_skills_exact():
     assert fresh.chunk_sizes == [3, 2] and all(torch.count_nonzero(t) == 0 for t in fresh.T)
     with pytest.raises(ValueError, match="token_dim must be >= 0"):
         make_pool(3, token_dim=-1)
+
+
+def test_weight_deltas_are_own_stage_low_rank_changes_and_keep_old_skills_exact():
+    pool = make_pool(3, delta_rank=2, delta_layers=L)
+    assert pool.out_keys[-2:] == [PROMPT_DELTA_DOWN, PROMPT_DELTA_UP]
+    query = torch.randn(3, DQ)
+    out = pool.compute_outputs(query)
+    # The first (pre-training) chunk carries none: K = 0, nothing changes.
+    assert out[PROMPT_DELTA_DOWN].shape == (3, L, 4, D, 0) and out[PROMPT_DELTA_UP].shape == (3, L, 4, 0, D)
+    pool.register_skill(0)
+    for skill in (1, 2):
+        pool.expand(2)
+        pool.freeze_old()
+        pool.register_skill(skill)
+    assert pool.delta_chunks == [1, 2]
+    assert {n for n, p in pool.named_parameters() if p.requires_grad} == {"P.2", "K.2", "A.2", "DA.2", "DB.2"}
+    out = pool.compute_outputs(query, torch.tensor([0, 1, 2]), mode="scoped")
+    assert torch.count_nonzero(out[PROMPT_DELTA_UP]) == 0  # DB starts at zero: the policy is unchanged
+    with torch.no_grad():
+        for p in pool.DB.values():
+            p.normal_()
+    skills = torch.tensor([0, 1, 2])
+    out = pool.compute_outputs(query, skills, mode="scoped")
+    down, up = out[PROMPT_DELTA_DOWN], out[PROMPT_DELTA_UP]
+    assert down.shape == (3, L, 4, D, 4) and up.shape == (3, L, 4, 4, D)
+    assert torch.count_nonzero(down[0]) == 0 and torch.count_nonzero(up[0]) == 0  # a pre-training skill
+    for b, (lo, hi) in {1: (3, 5), 2: (5, 7)}.items():  # each skill's own chunk, by hand
+        alpha = out[PROMPT_WEIGHTS][b, lo:hi]
+        want = torch.einsum("m,mltdr,mltre->ltde", alpha, pool.DB[str(b)], pool.DA[str(b)])  # sum alpha DB DA
+        got = torch.einsum("ltek,ltkd->ltde", down[b], up[b])
+        assert torch.allclose(got, want, atol=1e-5)
+    # Training a later chunk leaves the earlier skills' deltas the same bits, in any batch.
+    with torch.no_grad():
+        pool.DB["2"].normal_()
+        pool.DA["2"].normal_()
+    after = pool.compute_outputs(query, skills, mode="scoped")
+    assert torch.equal(after[PROMPT_DELTA_DOWN][:2], down[:2]) and torch.equal(after[PROMPT_DELTA_UP][:2], up[:2])
+    assert not torch.equal(after[PROMPT_DELTA_UP][2], up[2])
+    alone = pool.compute_outputs(query[1:2], torch.tensor([1]), mode="scoped")
+    assert torch.equal(alone[PROMPT_DELTA_DOWN][0], down[1]) and torch.equal(alone[PROMPT_DELTA_UP][0], up[1])
+    # Saved and loaded with its chunks; gradients reach the newest chunk only.
+    fresh = make_pool(3, delta_rank=2, delta_layers=L)
+    fresh.load_state_dict(pool.state_dict())
+    assert fresh.delta_chunks == [1, 2] and torch.equal(fresh.DB["1"], pool.DB["1"])
+    pool.freeze_old()
+    open_out = pool.compute_outputs(query, mode="open")
+    (open_out[PROMPT_DELTA_DOWN].sum() + open_out[PROMPT_DELTA_UP].sum()).backward()
+    assert pool.DA["1"].grad is None and pool.DA["2"].grad is not None and pool.DB["2"].grad is not None
+    with pytest.raises(ValueError, match="delta_rank and delta_layers"):
+        make_pool(3, delta_rank=2)
+    with pytest.raises(ValueError, match="same size"):
+        pool.expand(3)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
@@ -137,3 +139,30 @@ def test_no_condition_layers_is_the_plain_model_to_the_bit():
     x, t, cond, prompt = _inputs()
     assert torch.equal(plain(x, t, cond, prompt), zero(x, t, cond, prompt))
     assert [n for n, _ in plain.named_parameters()] == [n for n, _ in zero.named_parameters()]
+
+
+@pytest.mark.parametrize("placement", ["pre_proj", "post_proj"])
+def test_a_weight_delta_is_the_layer_with_changed_projections(placement):
+    # (down, up) per sample = the self-attention projections W + up^T down^T: the same as a copy of
+    # the model whose weights carry that change, in the uncached and the cached path.
+    torch.manual_seed(0)
+    dit = _dit(prompt_placement=placement)
+    x, t, cond, prompt = _inputs(2)
+    k = 3
+    down, up = torch.randn(2, L, 4, D, k) * 0.1, torch.randn(2, L, 4, k, D) * 0.1
+    empty = (torch.zeros(2, L, 4, D, 0), torch.zeros(2, L, 4, 0, D))
+    assert torch.equal(dit(x, t, cond, prompt, delta=empty), dit(x, t, cond, prompt))  # K = 0: no change
+    got = dit(x, t, cond, prompt, delta=(down, up))
+    cache = dit.encode_condition(cond, prompt, (down, up))
+    assert torch.allclose(dit.denoise(x, t, cache), got, atol=1e-5)
+    for b in range(2):
+        changed = copy.deepcopy(dit)
+        with torch.no_grad():
+            for i, layer in enumerate(changed.layers):
+                for j, name in enumerate(("q_proj", "k_proj", "v_proj", "out_proj")):
+                    getattr(layer.self_attn, name).weight += (down[b, i, j] @ up[b, i, j]).T
+        want = changed(x[b:b + 1], t[b:b + 1], cond[b:b + 1], prompt[b:b + 1])
+        assert torch.allclose(got[b:b + 1], want, atol=1e-5)
+    assert not torch.allclose(got, dit(x, t, cond, prompt), atol=1e-3)
+    with pytest.raises(ValueError, match="weight delta must be"):
+        dit(x, t, cond, prompt, delta=(down[:, :1], up[:, :1]))

@@ -48,6 +48,7 @@ class PPLStrategy(Strategy):
             query_dim=pc.query_dim, seed=cfg.seed, prompt_init_std=initial_prompt_std(cfg),
             state_dim=state_dim if pc.state_map else 0, state_map_mix=pc.state_map_mix,
             token_dim=cfg.policy.d_model if pc.token_map else 0,
+            delta_rank=pc.delta_rank, delta_layers=cfg.policy.n_layers if pc.delta_rank else 0,
         )
         #: The pool takes part once it holds trained components (always, with pre-trained prompts).
         self.pool_active = self.pretrain_prompts
@@ -109,12 +110,16 @@ class PPLStrategy(Strategy):
             self.pool_active = True
         self.pool.freeze_old()
         token_maps = {id(p) for p in self.pool.T.parameters()}
-        params = [p for p in self.pool.parameters() if p.requires_grad and id(p) not in token_maps]
+        deltas = {id(p) for p in self.pool.delta_parameters()}
+        params = [p for p in self.pool.parameters() if p.requires_grad and id(p) not in token_maps | deltas]
         lr = self.lifelong_lr()
         groups = [{"params": params, "lr": lr}]
         if self.pool.token_dim:
             groups.append({"params": [p for p in self.pool.T.parameters() if p.requires_grad],
                            "lr": self.cfg.prompt.token_map_lr})
+        if self.pool.delta_rank:
+            groups.append({"params": [p for p in self.pool.delta_parameters() if p.requires_grad],
+                           "lr": self.cfg.prompt.delta_lr})
         q = [p for p in self.query.parameters() if p.requires_grad]
         if q:
             groups.append({"params": q, "lr": lr})
