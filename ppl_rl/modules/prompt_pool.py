@@ -534,26 +534,29 @@ class PrimitivePromptPool(TensorDictModuleBase):
         b, lt = alpha.shape[0], (self.delta_layers, len(DELTA_TARGETS))
         sizes = [self.DA[k].shape[0] for k in self.DA]
         kk = (sizes[0] * self.delta_rank) if sizes and any(str(c) in self.DA for c in own) else 0
-        down = alpha.new_zeros(b, *lt, self.embed_dim, kk)
-        up = alpha.new_zeros(b, *lt, kk, self.embed_dim)
-        if not kk:
-            return down, up
         starts = [0]
         for size in self.chunk_sizes:
             starts.append(starts[-1] + size)
-        for c in sorted(set(own)):
+
+        def factors(c: int, rows: torch.Tensor | slice, n_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+            da, db = self.DA[str(c)], self.DB[str(c)]  # [n, L, 4, r, D], [n, L, 4, D, r]
+            a = alpha[rows, starts[c]: starts[c] + da.shape[0]]  # [b_c, n]
+            # [b_c, n, L, 4, r, D] -> [b_c, L, 4, D, n, r] -> [b_c, L, 4, D, n r]
+            d = (a[:, :, None, None, None, None] * da).permute(0, 2, 3, 5, 1, 4).reshape(n_rows, *lt,
+                                                                                         self.embed_dim, kk)
+            u = db.permute(1, 2, 0, 4, 3).reshape(*lt, kk, self.embed_dim)  # [L, 4, n r, D]
+            return d, u.unsqueeze(0).expand(n_rows, *u.shape).contiguous()
+
+        if kk and len(set(own)) == 1:  # one stage's samples (a training batch, one skill's episodes)
+            return factors(own[0], slice(None), b)
+        down = alpha.new_zeros(b, *lt, self.embed_dim, kk)
+        up = alpha.new_zeros(b, *lt, kk, self.embed_dim)
+        for c in sorted(set(own)) if kk else ():
             if str(c) not in self.DA:
                 continue
             idx = torch.tensor([i for i, o in enumerate(own) if o == c], device=alpha.device)
-            da, db = self.DA[str(c)], self.DB[str(c)]  # [n, L, 4, r, D], [n, L, 4, D, r]
-            n = da.shape[0]
-            a = alpha[idx, starts[c]: starts[c] + n]  # [b_c, n]
-            # [b_c, n, L, 4, r, D] -> [b_c, L, 4, D, n, r] -> [b_c, L, 4, D, n r]
-            d = (a[:, :, None, None, None, None] * da).permute(0, 2, 3, 5, 1, 4).reshape(len(idx), *lt,
-                                                                                         self.embed_dim, kk)
-            u = db.permute(1, 2, 0, 4, 3).reshape(*lt, kk, self.embed_dim)  # [L, 4, n r, D]
-            down = down.index_copy(0, idx, d)
-            up = up.index_copy(0, idx, u.unsqueeze(0).expand(len(idx), *u.shape))
+            d, u = factors(c, idx, len(idx))
+            down, up = down.index_copy(0, idx, d), up.index_copy(0, idx, u)
         return down, up
 
     def _scopes(self, skill: Any, batch: int) -> list[int]:
