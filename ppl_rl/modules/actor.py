@@ -604,13 +604,16 @@ class DiffusionChunkPlanner(TensorDictModuleBase):
         if pad:
             sub = sub[torch.cat([torch.arange(n), torch.zeros(pad, dtype=torch.long)])]
         sub = sub.clone(False)
-        maps = {"prompt": None, "state_map": None, "token_map": None, "delta": None}
+        maps = {"prompt": None, "state_map": None, "token_map": None}
         if self.prompt_module is not None:
             sub = self.prompt_module(sub)
         if self.prompt_module is not None or self.use_prompt:
             # A prompt module may legitimately write no prompt (a skill learned without prompts).
             maps = {"prompt": sub.get(PROMPT, None), "state_map": sub.get(PROMPT_STATE_MAP, None),
-                    "token_map": sub.get(PROMPT_TOKEN_MAP, None), "delta": prompt_delta(sub)}
+                    "token_map": sub.get(PROMPT_TOKEN_MAP, None)}
+            delta = prompt_delta(sub)
+            if delta is not None:  # passed only when present: a policy without weight deltas need not take it
+                maps["delta"] = delta
         chunk = self.policy.predict_chunk(sub, noise=noise, **maps)[:n]
         tensordict.set(ACTION_CHUNK, chunk.reshape(*batch_shape, c.horizon, c.action_dim))
         return tensordict
