@@ -28,7 +28,7 @@ SETS = {
     "defaults": (["place_cube_on_plate", "close_drawer", "put_mug_in_drawer"],
                  ["base", "token_map", "+cond_encoder", "+cross_attn", "+ffn", "+self_attn", "+state_encoder",
                   "+final", "+backbone", "m_new20", "lr1e-2", "lr1e-1", "lr3e-3", "token_map_lr3e-3",
-                  "steps4000", "delta_r2", "delta_r2_lr1e-3", "delta_r1"]),
+                  "steps4000", "delta_r2", "delta_r2_lr1e-3", "delta_r1", "delta_r2_query"]),
 }
 SKILLS, ORDER = SETS["flat"]
 

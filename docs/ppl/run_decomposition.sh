@@ -89,9 +89,11 @@ defaults)
     [delta_r2]="prompt.delta_rank=2 prompt.delta_lr=1e-2 $copy"
     [delta_r2_lr1e-3]="prompt.delta_rank=2 prompt.delta_lr=1e-3 $copy"
     [delta_r1]="prompt.delta_rank=1 prompt.delta_lr=1e-2 $copy"
+    # the same, the new components initialised at weight 1 for the skill's mean query
+    [delta_r2_query]="prompt.delta_rank=2 prompt.delta_lr=1e-2 prompt.new_init=query $copy"
   )
   order=(base +cross_attn +cond_encoder +ffn +self_attn +state_encoder +final +backbone m_new20 lr1e-2 lr1e-1
-         lr3e-3 token_map token_map_lr3e-3 steps4000 delta_r2 delta_r2_lr1e-3 delta_r1)
+         lr3e-3 token_map token_map_lr3e-3 steps4000 delta_r2 delta_r2_lr1e-3 delta_r1 delta_r2_query)
   ;;
 *) echo "unknown set $set_name; valid: flat defaults" >&2; exit 2 ;;
 esac
