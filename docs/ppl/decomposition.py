@@ -92,16 +92,23 @@ def figure(root: Path, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(SKILLS), figsize=(4.2 * len(SKILLS), 3.6), sharey=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    drawn = 0
     for name in ORDER:
         r = load(root / name)
         if r is None:
             continue
         c = curves(r)
-        style = {"lw": 2.5, "color": "k"} if name == "base" else {"lw": 1.3}
+        # Diagnostics (a shared part trainable, BWT < 0) dashed, the rest solid; colours repeat
+        # after ten rows, so the marker changes with them.
+        style = ({"lw": 2.5, "color": "k"} if name == "base" else
+                 {"lw": 1.3, "color": colors[drawn % len(colors)], "ls": "--" if name.startswith("+") else "-",
+                  "marker": "os^"[drawn // len(colors) % 3]})
+        drawn += name != "base"
         for ax, s in zip(axes, SKILLS):
             if s in c:
                 x, y = zip(*c[s])
-                ax.plot(x, y, marker="o", ms=3, label=name, **style)
+                ax.plot(x, y, **{"marker": "o", **style}, ms=3, label=name)
     for ax, s in zip(axes, SKILLS):
         ax.set_title(s)
         ax.set_xlabel("lifelong steps")
