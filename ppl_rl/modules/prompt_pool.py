@@ -419,9 +419,13 @@ class PrimitivePromptPool(TensorDictModuleBase):
         prompt reads: the entries of the state dict that can change its prompt, maps and weight
         deltas are ``P.<i>``, ``K.<i>``, ``A.<i>``, ``O.<i>``, ``T.<i>``, ``DA.<i>`` and ``DB.<i>``
         for ``i`` below this number."""
-        scope, total, n_chunks = self.scope(skill), 0, 0
+        return self._chunks_of(self.scope(skill))
+
+    def _chunks_of(self, n: int) -> int:
+        """How many chunks hold the first ``n`` components (the last of them a skill's own stage)."""
+        total, n_chunks = 0, 0
         for size in self.chunk_sizes:
-            if total >= scope:
+            if total >= n:
                 break
             total, n_chunks = total + size, n_chunks + 1
         return n_chunks
@@ -491,10 +495,10 @@ class PrimitivePromptPool(TensorDictModuleBase):
         q = query.reshape(-1, self.query_dim)
         m = self.num_components
         shapes = {"O": (self.state_dim,) * 2, "T": (self.token_dim,) * 2}
+        scopes = [m] * q.shape[0] if mode == "open" else self._scopes(skill, q.shape[0])
         if mode == "open":
             prompt, alpha, maps = self._combine(q, m, exact=False)
         else:
-            scopes = self._scopes(skill, q.shape[0])
             prompt = q.new_zeros(q.shape[0], self.n_layers, self.prompt_length, self.embed_dim)
             alpha = q.new_zeros(q.shape[0], m)
             maps = {name: q.new_zeros(q.shape[0], *shapes[name]) for name in self.map_names}
@@ -507,24 +511,13 @@ class PrimitivePromptPool(TensorDictModuleBase):
         out = {PROMPT: prompt.reshape(*lead, self.n_layers, self.prompt_length, self.embed_dim),
                PROMPT_WEIGHTS: alpha.reshape(*lead, m)}
         if self.delta_rank:
-            own = ([len(self.P) - 1] * q.shape[0] if mode == "open"
-                   else [self._chunk_of_scope(n) for n in self._scopes(skill, q.shape[0])])
-            down, up = self._deltas(alpha, own)
+            down, up = self._deltas(alpha, [self._chunks_of(n) - 1 for n in scopes])
             out[PROMPT_DELTA_DOWN] = down.reshape(*lead, *down.shape[1:])
             out[PROMPT_DELTA_UP] = up.reshape(*lead, *up.shape[1:])
         for name, key in (("O", PROMPT_STATE_MAP), ("T", PROMPT_TOKEN_MAP)):
             if name in maps:
                 out[key] = maps[name].reshape(*lead, *shapes[name])
         return out
-
-    def _chunk_of_scope(self, n: int) -> int:
-        """Index of the newest chunk among the first ``n`` components (a skill's own stage)."""
-        total = 0
-        for i, size in enumerate(self.chunk_sizes):
-            total += size
-            if total >= n:
-                return i
-        return len(self.P) - 1
 
     def _deltas(self, alpha: torch.Tensor, own: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample weight-delta factors (``[B, L, 4, D, K]``, ``[B, L, 4, K, D]``) of each

@@ -109,9 +109,8 @@ class PPLStrategy(Strategy):
             self.query.requires_grad_(True)
             self.pool_active = True
         self.pool.freeze_old()
-        token_maps = {id(p) for p in self.pool.T.parameters()}
-        deltas = {id(p) for p in self.pool.delta_parameters()}
-        params = [p for p in self.pool.parameters() if p.requires_grad and id(p) not in token_maps | deltas]
+        own_rate = {id(p) for p in [*self.pool.T.parameters(), *self.pool.delta_parameters()]}  # groups below
+        params = [p for p in self.pool.parameters() if p.requires_grad and id(p) not in own_rate]
         lr = self.lifelong_lr()
         groups = [{"params": params, "lr": lr}]
         if self.pool.token_dim:
