@@ -46,9 +46,14 @@ POLICY_STATES = ("privileged", "proprio")
 #: encoder, 2000 steps per skill, seed 0, the five lifelong skills, docs/RESULTS.md Part 0): FWT
 #: 0.56 at 1e-2 (0.00 on two skills) against 0.95 at 1e-3 (0.96 with adapters on every layer,
 #: which diverge at 1e-2), hence 1e-3. The PPL ablations use PPL's value so that they differ from
-#: it in one thing only. Sequential and ER fine-tune at ``lr_backbone``.
+#: it in one thing only. Sequential, ER and MoE fine-tune at :data:`FINE_TUNE_LR`.
 LIFELONG_LR: dict[str, float] = {"lora": 1e-3, "ppl": 3e-2, "ppl_text": 3e-2, "ppl_no_pretrain_prompts": 3e-2,
                                  "ppl_alg1": 3e-2, "ppl_xattn": 3e-2}
+#: Lifelong learning rate of the methods that fine-tune the backbone (sequential, ER, MoE) when
+#: ``train.lr_lifelong`` is unset: 1e-3, the rate every committed fine-tuning result was made with
+#: (``train.lr_backbone`` before pre-training moved to 3e-3; a new skill's 50 demonstrations are
+#: not the four skills' 400, and 3e-3 was not measured for them).
+FINE_TUNE_LR = 1e-3
 
 #: Values of ``baseline.lora_targets``.
 LORA_TARGETS: tuple[str, ...] = ("attention", "attention_ffn", "all")
@@ -221,6 +226,11 @@ class PromptConfig:
     delta_rank: int = field(default=0, metadata=LIFELONG_ONLY)
     #: Learning rate of the weight-delta factors (Adam), the rate of LoRA's adapters.
     delta_lr: float = field(default=1e-3, metadata=LIFELONG_ONLY)
+    #: How a stage's components are weighted in its weight delta
+    #: (:data:`~ppl_rl.modules.prompt_pool.DELTA_MIXES`): ``alpha`` (default), by the components'
+    #: weights, which the query moves along an episode; ``mean``, ``1 / n`` each, a fixed change
+    #: per stage (docs/PPL.md, section 5).
+    delta_mix: str = field(default="alpha", metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -242,16 +252,22 @@ class BaselineConfig:
 @dataclass
 class TrainConfig:
     batch_size: int = 64
-    pretrain_steps: int = 10000
-    lifelong_steps: int = field(default=2000, metadata=LIFELONG_ONLY)
-    #: 1e-3 rather than Diffusion Policy's 1e-4 (Chi et al., RSS 2023): at the earlier default budget
-    #: (2000 steps, batch 32) PPL's mean pre-training success was 0.33 with 1e-3 against 0.08 with
-    #: 1e-4 (20 episodes per skill).
-    lr_backbone: float = 1e-3
-    lr_prompt: float = 1e-3
+    #: 5000 pre-training steps at 3e-3 and 1000 steps per new skill (the earlier default, with
+    #: which every figure of docs/RESULTS.md and docs/PPL.md was made: 10000 and 2000 at 1e-3,
+    #: :data:`EARLIER_BUDGET`), so that the default main job fits 25 minutes on 2 cores; its
+    #: quality against the earlier budget is measured in docs/LEARNING.md, section 2.
+    pretrain_steps: int = 5000
+    lifelong_steps: int = field(default=1000, metadata=LIFELONG_ONLY)
+    #: Pre-training rate of the backbone. 3e-3: one skill reached at 3000 steps what 1e-3 reached
+    #: at 4000 (docs/LEARNING.md, section 1). 1e-3 before, rather than Diffusion Policy's 1e-4 (Chi
+    #: et al., RSS 2023): at an earlier budget (2000 steps, batch 32) PPL's mean pre-training
+    #: success was 0.33 with 1e-3 against 0.08 with 1e-4 (20 episodes per skill).
+    lr_backbone: float = 3e-3
+    #: Pre-training rate of PPL's prompt components and query.
+    lr_prompt: float = 3e-3
     #: Learning rate of every parameter a lifelong stage trains (the whole backbone for
     #: ``sequential``/``er``, the new adapter for ``lora``, the new components for PPL), for every
-    #: method. ``None``: the method's own, :data:`LIFELONG_LR` (``lr_backbone`` for the others),
+    #: method. ``None``: the method's own, :data:`LIFELONG_LR` (:data:`FINE_TUNE_LR` for the others),
     #: resolved by :func:`load_config` (:func:`resolve_lifelong_lr`).
     lr_lifelong: float | None = field(default=None, metadata=LIFELONG_ONLY)
     #: ``ppl_alg1`` only: learning rate of the backbone, which that variant trains in lifelong
@@ -311,12 +327,18 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
+#: The default profile's training budget before it was cut to fit 25 minutes: every figure of
+#: docs/RESULTS.md and docs/PPL.md was made with it. Give these overrides to reproduce one, or to
+#: resume or share the pre-training of a run made before.
+EARLIER_BUDGET: tuple[str, ...] = ("train.pretrain_steps=10000", "train.lifelong_steps=2000",
+                                   "train.lr_backbone=1e-3", "train.lr_prompt=1e-3")
+
 #: Profile overrides, applied over the dataclass defaults (which are the ``default`` profile).
-#: ``default`` is sized by the learning curves of docs/LEARNING.md to finish in about 40 minutes on
-#: a 2-core CPU (a training step at batch 64 about 60 ms; batched evaluation): batch 64, 10000
-#: pre-training steps (about 40 passes over each pre-training skill's windows) and 2000 steps per
-#: new skill, FWT checkpoints at half and end of each stage, 50 evaluation episodes per entry.
-#: ``full`` and ``gpu`` keep the same recipe with longer budgets and FWT checkpoints every quarter.
+#: ``default`` is sized by the learning curves of docs/LEARNING.md to finish in 25 minutes on
+#: a 2-core CPU (batched evaluation): batch 64, 5000 pre-training steps at 3e-3 (about 20 passes
+#: over each pre-training skill's windows) and 1000 steps per new skill, FWT checkpoints at half
+#: and end of each stage, 50 evaluation episodes per entry. ``full`` and ``gpu`` keep the earlier
+#: recipe (pre-training at 1e-3) with longer budgets and FWT checkpoints every quarter.
 #: The ``smoke`` profile's two pre-training and two lifelong skills per suite (the tabletop's are
 #: in :data:`PROFILE_OVERRIDES`); a suite not listed keeps its own split.
 SMOKE_SKILLS: dict[str, tuple[list[str], list[str]]] = {
@@ -348,14 +370,16 @@ PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
     "default": {},
     "full": {
         "data": {"pretrain_episodes": 200, "lifelong_episodes": 50},
-        "train": {"batch_size": 64, "pretrain_steps": 20000, "lifelong_steps": 5000},
+        "train": {"batch_size": 64, "pretrain_steps": 20000, "lifelong_steps": 5000, "lr_backbone": 1e-3,
+                  "lr_prompt": 1e-3},
         "eval": {"episodes": 50, "checkpoints_per_stage": 4},
     },
     "gpu": {
         "device": "cuda",
         "data": {"pretrain_episodes": 200, "lifelong_episodes": 50},
         "policy": {"n_layers": 8, "d_model": 256, "n_heads": 8},
-        "train": {"batch_size": 256, "pretrain_steps": 50000, "lifelong_steps": 10000},
+        "train": {"batch_size": 256, "pretrain_steps": 50000, "lifelong_steps": 10000, "lr_backbone": 1e-3,
+                  "lr_prompt": 1e-3},
         "eval": {"episodes": 50, "checkpoints_per_stage": 4},
     },
 }
@@ -471,13 +495,13 @@ def resolve_skills(d: DataConfig, suite: Any) -> tuple[list[str], list[str]]:
 
 def resolve_lifelong_lr(cfg: Config) -> float:
     """The learning rate of what a lifelong stage trains: ``train.lr_lifelong`` if set, else the
-    method's :data:`LIFELONG_LR`, else ``train.lr_backbone``.
+    method's :data:`LIFELONG_LR`, else :data:`FINE_TUNE_LR`.
 
     The one resolver of it: :func:`load_config` stores its value (so that a run's ``config.json``
     names the rate it used) and the strategies read it through here.
     """
     lr = cfg.train.lr_lifelong
-    return LIFELONG_LR.get(cfg.method, cfg.train.lr_backbone) if lr is None else lr
+    return LIFELONG_LR.get(cfg.method, FINE_TUNE_LR) if lr is None else lr
 
 
 def resolve_state_encoder(cfg: Config) -> str:
@@ -589,7 +613,7 @@ def check_policy_config(p: PolicyConfig, suite: Any, suite_name: str) -> None:
 def check_prompt_config(q: PromptConfig, method: str) -> None:
     """Checks ``prompt.*`` (``method``: the run's, which ``prompt.unfreeze`` must apply to)."""
     from ppl_rl.modules.attention import PROMPT_PLACEMENTS
-    from ppl_rl.modules.prompt_pool import NEW_COMPONENT_INITS, POOL_MODES, STATE_MAP_MIXES
+    from ppl_rl.modules.prompt_pool import DELTA_MIXES, NEW_COMPONENT_INITS, POOL_MODES, STATE_MAP_MIXES
     from ppl_rl.modules.query import QUERY_TYPES
 
     if not (isinstance(q.prompt_length, int) and q.prompt_length >= 2 and q.prompt_length % 2 == 0):
@@ -613,6 +637,10 @@ def check_prompt_config(q: PromptConfig, method: str) -> None:
     check_float("prompt.token_map_lr", q.token_map_lr, 0.0, lo_open=True)
     check_int("prompt.delta_rank", q.delta_rank, 0)
     check_float("prompt.delta_lr", q.delta_lr, 0.0, lo_open=True)
+    check_choice("prompt.delta_mix", q.delta_mix, DELTA_MIXES, what="weight-delta mix")
+    if q.delta_mix != "alpha" and not q.delta_rank:
+        raise config_error("prompt.delta_mix", q.delta_mix,
+                           "mixes weight deltas; set prompt.delta_rank > 0 as well, or leave it at alpha")
     if q.delta_rank and (not method.startswith("ppl") or method == "ppl_no_pretrain_prompts"):
         raise config_error("prompt.delta_rank", q.delta_rank,
                            "weight deltas belong to the prompt components that lifelong stages add; only the PPL "
@@ -694,6 +722,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "prompt.token_map_lr": 1e-2,  # read only with token maps
     "prompt.delta_rank": 0,
     "prompt.delta_lr": 1e-3,  # read only with weight deltas
+    "prompt.delta_mix": "alpha",  # read only with weight deltas
     "policy.state_encoder": "flat",
     "baseline.lora_targets": "attention",
     "env.libero_suite": "libero_goal",  # read only with env.suite=libero, resolved at load

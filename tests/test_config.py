@@ -8,10 +8,11 @@ from ppl_rl.config import ConfigError, PolicyConfig, lifelong_only_keys, load_co
 
 
 def test_lifelong_learning_rate_resolves_to_the_method_default():
-    from ppl_rl.config import LIFELONG_LR
+    from ppl_rl.config import FINE_TUNE_LR, LIFELONG_LR
 
     assert load_config(["method=ppl"]).train.lr_lifelong == LIFELONG_LR["ppl"]
-    assert load_config(["method=sequential"]).train.lr_lifelong == load_config([]).train.lr_backbone
+    # Fine-tuning keeps its own rate, not pre-training's.
+    assert load_config(["method=sequential"]).train.lr_lifelong == FINE_TUNE_LR != load_config([]).train.lr_backbone
     assert load_config(["method=lora", "train.lr_lifelong=0.005"]).train.lr_lifelong == 0.005
 
 
@@ -28,7 +29,7 @@ def test_lifelong_only_keys_are_the_marked_fields():
         "train.lifelong_steps", "train.lr_lifelong", "train.lr_lifelong_backbone", "prompt.new_init",
         "eval.videos", "eval.n_envs", "eval.workers", "eval.test_episodes", "eval.test_seed",
         "prompt.unfreeze", "baseline.lora_targets", "prompt.state_map", "prompt.state_map_mix",
-        "prompt.token_map", "prompt.token_map_lr", "prompt.delta_rank", "prompt.delta_lr",
+        "prompt.token_map", "prompt.token_map_lr", "prompt.delta_rank", "prompt.delta_lr", "prompt.delta_mix",
     )
     assert set(LIFELONG_ONLY_KEYS) == set(lifelong_only_keys()) == set(by_hand)
     assert len(LIFELONG_ONLY_KEYS) == len(by_hand)
@@ -66,3 +67,20 @@ def test_valid_values_are_those_of_the_owning_module(override, module, name, mon
     key, _, value = override.partition("=")
     monkeypatch.setattr(owner, name, (*valid, value.strip("[]")))
     assert load_config(["profile=smoke", override])
+
+
+def test_the_earlier_budget_overrides_give_the_budget_of_the_committed_figures():
+    # Every committed figure (docs/RESULTS.md, docs/PPL.md) was made with 10000 / 2000 steps at 1e-3;
+    # EARLIER_BUDGET is what their commands need today, and it changes nothing else.
+    from omegaconf import OmegaConf
+
+    from ppl_rl.config import EARLIER_BUDGET
+    from ppl_rl.rundir import flatten_config
+
+    now, then = load_config(["method=sequential"]), load_config(["method=sequential", *EARLIER_BUDGET])
+    t = then.train
+    assert (t.pretrain_steps, t.lifelong_steps, t.lr_backbone, t.lr_prompt) == (10000, 2000, 1e-3, 1e-3)
+    assert t.lr_lifelong == 1e-3  # fine-tuning's rate, then as now
+    a, b = (flatten_config(OmegaConf.to_container(c)) for c in (now, then))
+    assert {k for k in a if a[k] != b[k]} == {"train.pretrain_steps", "train.lifelong_steps",
+                                              "train.lr_backbone", "train.lr_prompt"}

@@ -26,11 +26,14 @@ py=${PY:-.venv/bin/python}
 set_name=flat
 if [ "${1:-}" = "--set" ]; then set_name=$2; shift 2; fi
 declare -A probe
+# The training budget every row was made with (the default profile's before 5000 / 1000 steps at
+# 3e-3; ppl_rl.config.EARLIER_BUDGET).
+earlier=(train.pretrain_steps=10000 train.lifelong_steps=2000 train.lr_backbone=1e-3 train.lr_prompt=1e-3)
 case $set_name in
 flat)
   out=${OUT:-runs/decomp}
   common=("data.lifelong_skills=[grasp_banana,place_cube_on_plate,put_mug_in_drawer]" "prompt.modes=[scoped]"
-          eval.checkpoints_per_stage=4 method=ppl)
+          eval.checkpoints_per_stage=4 method=ppl "${earlier[@]}")
   flat="policy.state_encoder=flat prompt.state_map=false"
   copy="pretrain_from=$out/base $flat"
   edemos="data.root=$out/demos/tabletop_img64_warm_pre100_life50_seed0_dis"
@@ -65,7 +68,7 @@ defaults)
   # the pre-training of a default run in $out (PRETRAIN=$out/<run>) and the rows compare with the
   # study's entries.
   common=("data.lifelong_skills=[place_cube_on_plate,close_drawer,put_mug_in_drawer]" "prompt.modes=[scoped]"
-          method=ppl)
+          method=ppl "${earlier[@]}")
   # PRETRAIN also stands in for `base`'s pre-training in the other probes, so that a probe can run
   # without `base` (its pre-training is then PRETRAIN's, and the rows compare by its digests).
   copy="pretrain_from=${PRETRAIN:-$out/decomp_base}"

@@ -65,6 +65,10 @@ POOL_MODES = ("open", "scoped")
 #: (``sum alpha_m O_m``), ``own`` from the newest chunk in its scope only (the components its own
 #: stage added).
 STATE_MAP_MIXES = ("pool", "own")
+#: How a stage's weight deltas are weighted (:class:`PrimitivePromptPool`, ``delta_mix``): by the
+#: components' weights ``alpha`` (the query's mixing, as for the prompts), or every component of
+#: the stage by ``1 / n`` (a fixed change per stage, the same at every planning step).
+DELTA_MIXES = ("alpha", "mean")
 #: Initialisations of an expansion's components (:meth:`PrimitivePromptPool.expand`).
 NEW_COMPONENT_INITS = ("random", "query")
 #: The projections of a self-attention that a component's weight delta changes, in the order of
@@ -169,6 +173,10 @@ class PrimitivePromptPool(TensorDictModuleBase):
             ``embed_dim`` (module docstring; ``DA`` and ``DB``, keyed by chunk index). Mixed over
             the components of a sample's own stage, whatever ``state_map_mix``. Default 0: none.
         delta_layers: decoder layers the weight deltas change (required with ``delta_rank``).
+        delta_mix: weights of a stage's components in its weight delta (:data:`DELTA_MIXES`):
+            ``"alpha"`` (default), the components' weights as for the prompts; ``"mean"``,
+            ``1 / n`` for each of the stage's ``n`` components, so the change does not move with
+            the query along an episode.
 
     Example:
         >>> import torch
@@ -199,8 +207,12 @@ class PrimitivePromptPool(TensorDictModuleBase):
         token_dim: int = 0,
         delta_rank: int = 0,
         delta_layers: int = 0,
+        delta_mix: str = "alpha",
     ) -> None:
         super().__init__()
+        if delta_mix not in DELTA_MIXES:
+            raise ValueError(f"PrimitivePromptPool: delta_mix must be one of {DELTA_MIXES}, got {delta_mix!r}")
+        self.delta_mix = delta_mix
         if int(delta_rank) < 0 or int(delta_layers) < 0 or (int(delta_rank) > 0) != (int(delta_layers) > 0):
             raise ValueError("PrimitivePromptPool: delta_rank and delta_layers must both be > 0 (weight deltas) "
                              f"or both 0, got delta_rank={delta_rank}, delta_layers={delta_layers}")
@@ -522,7 +534,8 @@ class PrimitivePromptPool(TensorDictModuleBase):
     def _deltas(self, alpha: torch.Tensor, own: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample weight-delta factors (``[B, L, 4, D, K]``, ``[B, L, 4, K, D]``) of each
         sample's own chunk ``own[b]``, its components' factors scaled by its weights ``alpha``
-        (elementwise, so a sample's factors are the same bits in any batch); zero for a sample
+        (``delta_mix="mean"``: by ``1 / n``; elementwise, so a sample's factors are the same bits
+        in any batch); zero for a sample
         whose own chunk carries none, ``K = 0`` when no sample's does."""
         b, lt = alpha.shape[0], (self.delta_layers, len(DELTA_TARGETS))
         sizes = [self.DA[k].shape[0] for k in self.DA]
@@ -534,6 +547,8 @@ class PrimitivePromptPool(TensorDictModuleBase):
         def factors(c: int, rows: torch.Tensor | slice, n_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
             da, db = self.DA[str(c)], self.DB[str(c)]  # [n, L, 4, r, D], [n, L, 4, D, r]
             a = alpha[rows, starts[c]: starts[c] + da.shape[0]]  # [b_c, n]
+            if self.delta_mix == "mean":
+                a = torch.full_like(a, 1.0 / da.shape[0])
             # [b_c, n, L, 4, r, D] -> [b_c, L, 4, D, n, r] -> [b_c, L, 4, D, n r]
             d = (a[:, :, None, None, None, None] * da).permute(0, 2, 3, 5, 1, 4).reshape(n_rows, *lt,
                                                                                          self.embed_dim, kk)
@@ -655,7 +670,8 @@ class PrimitivePromptPool(TensorDictModuleBase):
             f"skills={len(self.skills)}"
             + (f", state_dim={self.state_dim}" if self.state_dim else "")
             + (f", token_dim={self.token_dim}" if self.token_dim else "")
-            + (f", delta_rank={self.delta_rank}, delta_chunks={self.delta_chunks}" if self.delta_rank else "")
+            + (f", delta_rank={self.delta_rank}, delta_mix={self.delta_mix!r}, delta_chunks={self.delta_chunks}"
+               if self.delta_rank else "")
         )
 
 

@@ -53,6 +53,7 @@ FAST = [
     "train.pretrain_steps=300",
     "train.lifelong_steps=200",
     "train.lr_backbone=3e-3",
+    "train.lr_prompt=1e-3",
     "train.warmup_steps=20",
     "eval.episodes=8",
     "eval.checkpoints_per_stage=3",
@@ -60,9 +61,10 @@ FAST = [
 ]
 #: Methods whose fast runs copy the pre-training of another's (same pre-training family): it
 #: is the same computation, run once.
-PRETRAIN_FROM = {"er": "lora", "ppl_delta": "ppl"}
+PRETRAIN_FROM = {"er": "lora", "ppl_delta": "ppl", "ppl_delta_mean": "ppl"}
 #: Fast runs of a method with other lifelong settings, by name: (method, overrides).
-VARIANTS = {"ppl_delta": ("ppl", ["prompt.delta_rank=2", "prompt.delta_lr=1e-2"])}
+VARIANTS = {"ppl_delta": ("ppl", ["prompt.delta_rank=2", "prompt.delta_lr=1e-2"]),
+            "ppl_delta_mean": ("ppl", ["prompt.delta_rank=2", "prompt.delta_lr=1e-2", "prompt.delta_mix=mean"])}
 
 
 def comparable(results: dict) -> dict:

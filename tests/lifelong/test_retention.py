@@ -46,12 +46,15 @@ def _restored(fast, method: str):
     return exp, strategy, results
 
 
-@pytest.mark.parametrize(("method", "mode"), [("ppl", "scoped"), ("lora", "open"), ("ppl_delta", "scoped")])
+@pytest.mark.parametrize(("method", "mode"), [("ppl", "scoped"), ("lora", "open"), ("ppl_delta", "scoped"),
+                                            ("ppl_delta_mean", "scoped")])
 def test_old_skills_replay_exactly_after_the_last_stage(fast, method, mode):
-    # ppl_delta: PPL whose new components also carry self-attention weight deltas (prompt.delta_rank).
+    # ppl_delta: PPL whose new components also carry self-attention weight deltas (prompt.delta_rank);
+    # ppl_delta_mean: the same deltas, each stage's a fixed mean of its components' (prompt.delta_mix=mean).
     exp, strategy, results = _restored(fast, method)
-    if method == "ppl_delta":  # the deltas were trained: the old lifelong skill's is not zero
+    if method.startswith("ppl_delta"):  # the deltas were trained: the old lifelong skill's is not zero
         assert strategy.pool.delta_chunks == [1, 2] and strategy.pool.DB["1"].abs().sum() > 0
+        assert strategy.pool.delta_mix == ("mean" if method == "ppl_delta_mean" else "alpha")
     assert mode == strategy.learn_mode
     learned = entries_when_learned(results)
     last = results["skills"]["lifelong"][-1]

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from ppl_rl import keys
-from ppl_rl.config import METHODS, load_config
+from ppl_rl.config import FINE_TUNE_LR, METHODS, load_config
 from ppl_rl.lifelong.strategies import make_strategy
 
 S, A, DT, B = 31, 4, 32, 6
@@ -253,9 +253,9 @@ def test_lifelong_learning_rate_applies_to_what_a_new_skill_trains(method):
     cfg, s = _strategy(method)
     pre = {id(p): g["lr"] for g in s.setup_pretrain() for p in g["params"]}
     default = s.setup_stage(1, "grasp_banana", 4)
-    from ppl_rl.config import LIFELONG_LR
+    from ppl_rl.config import FINE_TUNE_LR, LIFELONG_LR
 
-    expected = cfg.train.lr_backbone if method in ("sequential", "er") else LIFELONG_LR[method]
+    expected = FINE_TUNE_LR if method in ("sequential", "er") else LIFELONG_LR[method]
     assert {g["lr"] for g in default} == {expected}
     cfg2 = load_config(["profile=smoke", f"method={method}", "train.lr_lifelong=0.0123"])
     s2 = make_strategy(cfg2, S, A, DT, _stats())
@@ -368,7 +368,7 @@ def test_unfreeze_diagnostic_trains_the_new_components_and_exactly_the_named_par
     part_params = {n for n, _ in s.modules.named_parameters() if n.startswith(prefixes)}
     assert part_params and trainable == newest | part_params
     assert with_grad <= trainable and with_grad & part_params
-    assert groups[-1]["lr"] == cfg.train.lr_backbone
+    assert groups[-1]["lr"] == FINE_TUNE_LR
     # the pre-trained components stay frozen
     assert not any(n.startswith(("pool.P.0", "pool.K.0", "pool.A.0", "query.")) for n in trainable)
 
@@ -502,6 +502,6 @@ def test_weight_deltas_train_with_the_new_components_at_their_own_rate():
     (delta_group,) = [g for g in groups if any(p is s.pool.DB["1"] for p in g["params"])]
     assert delta_group["lr"] == 5e-4 and len(delta_group["params"]) == 2
     for bad in (["method=lora", "prompt.delta_rank=2"], ["method=ppl_no_pretrain_prompts", "prompt.delta_rank=2"],
-                ["method=ppl", "prompt.delta_rank=-1"]):
+                ["method=ppl", "prompt.delta_rank=-1"], ["method=ppl", "prompt.delta_mix=mean"]):
         with pytest.raises(Exception, match="prompt.delta_rank"):
             load_config(bad)

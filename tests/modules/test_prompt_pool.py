@@ -386,5 +386,31 @@ def test_weight_deltas_are_own_stage_low_rank_changes_and_keep_old_skills_exact(
     assert pool.DA["1"].grad is None and pool.DA["2"].grad is not None and pool.DB["2"].grad is not None
     with pytest.raises(ValueError, match="delta_rank and delta_layers"):
         make_pool(3, delta_rank=2)
+    with pytest.raises(ValueError, match="delta_mix must be one of"):
+        make_pool(3, delta_rank=2, delta_layers=L, delta_mix="sum")
     with pytest.raises(ValueError, match="same size"):
         pool.expand(3)
+
+
+def test_mean_mixed_weight_deltas_are_the_stages_fixed_change_whatever_the_query():
+    # delta_mix="mean": a stage's change is the mean of its components' DB DA, the same for every
+    # query (the prompts are still mixed by alpha), and old skills keep theirs.
+    pool = make_pool(3, delta_rank=2, delta_layers=L, delta_mix="mean")
+    pool.register_skill(0)
+    for skill in (1, 2):
+        pool.expand(2)
+        pool.freeze_old()
+        pool.register_skill(skill)
+    with torch.no_grad():
+        for p in pool.DB.values():
+            p.normal_()
+    skills = torch.tensor([1, 1, 2])
+    out = pool.compute_outputs(torch.randn(3, DQ), skills, mode="scoped")
+    other = pool.compute_outputs(torch.randn(3, DQ), skills, mode="scoped")
+    got = torch.einsum("bltek,bltkd->bltde", out[PROMPT_DELTA_DOWN], out[PROMPT_DELTA_UP])
+    for b, chunk in enumerate(("1", "1", "2")):
+        want = torch.einsum("mltdr,mltre->ltde", pool.DB[chunk], pool.DA[chunk]) / 2
+        assert torch.allclose(got[b], want, atol=1e-5)
+    assert torch.equal(other[PROMPT_DELTA_DOWN], out[PROMPT_DELTA_DOWN])  # no query dependence
+    assert not torch.equal(other[PROMPT], out[PROMPT])  # the prompts still follow the query
+    assert "delta_mix='mean'" in pool.extra_repr()

@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from ppl_rl import keys
-from ppl_rl.config import Config
+from ppl_rl.config import FINE_TUNE_LR, Config
 from ppl_rl.lifelong.strategies.base import ParamGroups, Strategy, TrainingData
 from ppl_rl.lifelong.strategies.fingerprint import pool_tensors_used
 from ppl_rl.lifelong.strategies.prompt_init import initial_prompt_std, mean_query, new_component_std
@@ -49,6 +49,7 @@ class PPLStrategy(Strategy):
             state_dim=state_dim if pc.state_map else 0, state_map_mix=pc.state_map_mix,
             token_dim=cfg.policy.d_model if pc.token_map else 0,
             delta_rank=pc.delta_rank, delta_layers=cfg.policy.n_layers if pc.delta_rank else 0,
+            delta_mix=pc.delta_mix,
         )
         #: The pool takes part once it holds trained components (always, with pre-trained prompts).
         self.pool_active = self.pretrain_prompts
@@ -124,7 +125,7 @@ class PPLStrategy(Strategy):
             groups.append({"params": q, "lr": lr})
         extra = self.unfrozen_parameters()
         if extra:
-            groups.append({"params": extra, "lr": self.cfg.train.lr_backbone})
+            groups.append({"params": extra, "lr": FINE_TUNE_LR})  # the backbone's fine-tuning rate
         return groups
 
     def unfrozen_parameters(self) -> list[nn.Parameter]:
