@@ -599,6 +599,9 @@ def check_policy_config(p: PolicyConfig, suite: Any, suite_name: str) -> None:
     check_choice("policy.state", p.state, POLICY_STATES, what="policy state")
     if p.state == "proprio" and suite.proprio_dims is None:
         raise config_error("policy.state", p.state, f"suite {suite_name!r} does not name its proprioceptive dimensions")
+    if p.image_shift and not p.use_image:
+        raise config_error("policy.image_shift", p.image_shift, "shifts the image history; set policy.use_image=true "
+                           "as well, or leave it at 0")
     check_choice("policy.state_encoder", p.state_encoder, STATE_ENCODERS, what="state encoder")
     if p.state_encoder == "entity":
         from ppl_rl.envs.entities import state_entities
@@ -728,6 +731,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "env.libero_suite": "libero_goal",  # read only with env.suite=libero, resolved at load
     "env.max_episode_steps": None,
     "policy.image_encoder": "dp",
+    "policy.image_shift": 0,
 }
 
 

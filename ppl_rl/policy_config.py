@@ -48,6 +48,9 @@ class DiffusionSettings:
             (:data:`~ppl_rl.modules.encoders.IMAGE_STEMS`): ``"dp"`` (32/64/64 channels, the first
             layer at stride 2) or ``"small"`` (32/32/64, the first two at stride 2: a stem sized
             for 64 px, about 7x fewer FLOPs). Defaults to ``"dp"``.
+        image_shift: random-shift augmentation of the image history in training, in pixels
+            (:func:`~ppl_rl.modules.encoders.random_shift`: pad and crop back, one offset per
+            sample). Defaults to 0: none.
 
     Example:
         >>> DiffusionSettings(d_model=64).n_heads
@@ -66,3 +69,4 @@ class DiffusionSettings:
     num_inference_steps: int = 10
     prediction_type: str = "epsilon"
     image_encoder: str = "dp"
+    image_shift: int = 0

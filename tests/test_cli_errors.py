@@ -177,6 +177,10 @@ def test_eval_lighting_refuses_a_missing_run_without_creating_it(tmp_path, monke
      "train.batch_size=abc: Value 'abc' of type 'str' could not be converted to Integer"),
     (["trian.batch_size=8"], "trian.batch_size=8: Key 'trian' not in 'Config'. Did you mean: 'train'?"),
     (["batch_size"], "batch_size: not of the form key=value"),
+    (["policy.image_shift=4"], "policy.image_shift=4: shifts the image history; set policy.use_image=true "
+                               "as well, or leave it at 0"),
+    (["policy.use_image=true", "policy.state=proprio", "policy.image_shift=-1"],
+     "policy.image_shift=-1: must be an integer >= 0"),
 ])
 def test_invalid_settings_are_one_line_config_errors(overrides, message):
     with pytest.raises(ConfigError) as info:

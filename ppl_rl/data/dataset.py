@@ -354,9 +354,10 @@ class DemoDataset:
         :data:`~ppl_rl.keys.IMAGE_FEATURES` ``[B, n_obs, D]`` in place of ``IMAGE_HISTORY``.
 
         For a training stage that trains nothing of the image encoder (its parameters frozen, and
-        the encoder a per-frame function with no dropout or augmentation, as
-        :class:`~ppl_rl.modules.encoders.ImageEncoder` is): each window's features are then what
-        the encoder would compute on its frames, but every frame is encoded once instead of once
+        the encoder a per-frame function with no dropout, as
+        :class:`~ppl_rl.modules.encoders.ImageEncoder` is; it runs in eval mode here, so a
+        training-mode augmentation is not applied): each window's features are then what the
+        encoder computes on its frames in eval mode, but every frame is encoded once instead of once
         per batch that draws it. The sampled windows (the generator's draws) are unchanged.
 
         Returns:
@@ -372,6 +373,8 @@ class DemoDataset:
             raise ValueError("cache_image_features: the encoder has trainable parameters; cached features "
                              "would go stale as it trains")
         device = next(encoder.parameters()).device
+        was_training = encoder.training
+        encoder.eval()  # the frames as stored (an encoder's training-mode augmentation off)
         chunks = []
         starts = range(0, self._image.shape[0], batch_size)
         if progress:
@@ -381,6 +384,7 @@ class DemoDataset:
         for i in starts:
             frames = self._image[i : i + batch_size].to(device)
             chunks.append(encoder(frames[:, None])[:, 0].float())
+        encoder.train(was_training)
         self._image_features = torch.cat(chunks).to(self.device)
         return int(self._image.shape[0])
 

@@ -266,13 +266,17 @@ class LifelongExperiment:
         """A stage that trains nothing of the image encoder (PPL's, LoRA's on its default targets)
         and samples the current skill's demos only reads each frame's features, encoded once
         (:meth:`~ppl_rl.data.dataset.DemoDataset.cache_image_features`), instead of running the
-        encoder on every batch. Returns whether it did."""
+        encoder on every batch. The features are of the stored frames: a random shift
+        (``policy.image_shift``) is not applied in such a stage. Returns whether it did."""
         encoder = s.policy.image_encoder
         if (encoder is None or sampler is not current or self.trainer.finished(name)
                 or any(p.requires_grad for p in encoder.parameters())):
             return False
         n = current.cache_image_features(encoder, progress=self.progress)
         log.info("%s: the frozen image encoder's features of %d frames cached for the stage", name, n)
+        if encoder.shift:  # the features are of the frames as stored: no shift in this stage
+            log.info("%s: policy.image_shift=%d applies where the image encoder trains; this stage reads the "
+                     "features of unshifted frames", name, encoder.shift)
         return True
 
     # ------------------------------------------------------------------ a finished run's policy

@@ -97,6 +97,7 @@ def check_policy_settings(c: Any, prefix: str = "") -> None:
               f"{prefix}num_train_timesteps={c.num_train_timesteps}")
     check_choice(f"{prefix}prediction_type", c.prediction_type, PREDICTION_TYPES, what="prediction type")
     check_choice(f"{prefix}image_encoder", c.image_encoder, tuple(IMAGE_STEMS), what="image encoder")
+    check_int(f"{prefix}image_shift", c.image_shift, 0)
 
 
 @dataclass
@@ -271,7 +272,8 @@ class DiffusionPolicy(nn.Module):
         )
         self.image_encoder = (
             ImageEncoder(c.d_model, in_channels=c.image_shape[0], n_keypoints=c.n_keypoints,
-                         channels=IMAGE_STEMS[c.image_encoder][0], strides=IMAGE_STEMS[c.image_encoder][1])
+                         channels=IMAGE_STEMS[c.image_encoder][0], strides=IMAGE_STEMS[c.image_encoder][1],
+                         shift=c.image_shift)
             if c.image_shape is not None
             else None
         )

@@ -14,7 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["IMAGE_STEMS", "EntityStateEncoder", "ImageEncoder", "SpatialSoftmax", "StateEncoder", "TextProjection"]
+__all__ = ["IMAGE_STEMS", "EntityStateEncoder", "ImageEncoder", "SpatialSoftmax", "StateEncoder", "TextProjection",
+           "random_shift"]
 
 #: Conv stacks of :class:`ImageEncoder` by name: ``(channels, strides)`` of the 3x3 layers.
 #: ``dp``: the width of Diffusion Policy's small encoders, full resolution after the first layer;
@@ -24,6 +25,36 @@ IMAGE_STEMS: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {
     "dp": ((32, 64, 64), (2, 1, 1)),
     "small": ((32, 32, 64), (2, 2, 1)),
 }
+
+
+def random_shift(images: Tensor, pad: int, generator: torch.Generator | None = None) -> Tensor:
+    """Random-shift augmentation: each sample's frames padded by ``pad`` pixels (edge pixels
+    repeated) and cropped back to ``H x W`` at an offset drawn uniformly in ``[0, 2 pad]`` per axis,
+    the same offset for every frame of a sample (DrQ, Kostrikov et al., ICLR 2021; Diffusion Policy
+    crops at random for the same purpose), so that the motion between a sample's frames is kept.
+
+    Args:
+        images: ``[B, n, C, H, W]`` float frames.
+        pad: the largest shift in pixels (0: ``images`` unchanged).
+        generator: the CPU generator of the offsets (default: torch's global one).
+
+    Example:
+        >>> x = torch.rand(4, 2, 3, 8, 8)
+        >>> random_shift(x, 2).shape
+        torch.Size([4, 2, 3, 8, 8])
+    """
+    if pad <= 0:
+        return images
+    b, n, c, h, w = images.shape
+    padded = F.pad(images.flatten(0, 1), (pad, pad, pad, pad), mode="replicate").view(b, n, c, h + 2 * pad,
+                                                                                      w + 2 * pad)
+    off = torch.randint(0, 2 * pad + 1, (2, b), generator=generator).to(images.device)
+    rows = (off[0, :, None] + torch.arange(h, device=images.device))[:, None, None, :, None]  # [b, 1, 1, h, 1]
+    cols = (off[1, :, None] + torch.arange(w, device=images.device))[:, None, None, None, :]  # [b, 1, 1, 1, w]
+    bi = torch.arange(b, device=images.device)[:, None, None, None, None]
+    ni = torch.arange(n, device=images.device)[None, :, None, None, None]
+    ci = torch.arange(c, device=images.device)[None, None, :, None, None]
+    return padded[bi, ni, ci, rows, cols]
 
 
 class StateEncoder(nn.Module):
@@ -136,6 +167,9 @@ class ImageEncoder(nn.Module):
     """Small conv encoder ``[B, n_obs, C, H, W] -> [B, n_obs, D]``.
 
     Inputs may be uint8 in ``[0, 255]`` (scaled to ``[0, 1]``) or float already in ``[0, 1]``.
+    With ``shift > 0`` every sample's frames are shifted at random (:func:`random_shift`) in
+    training mode only; in eval mode (evaluation, cached features) the encoder reads the frames as
+    they are.
 
     Args:
         embed_dim: token width ``D``.
@@ -144,6 +178,8 @@ class ImageEncoder(nn.Module):
         strides: stride of each conv layer. Defaults to 2 for the first, 1 for the others.
         n_keypoints: spatial-softmax keypoints. Defaults to 32.
         groups: GroupNorm groups. Defaults to 8.
+        shift: random-shift augmentation in training mode, in pixels (:func:`random_shift`).
+            Defaults to 0: none.
 
     Example:
         >>> enc = ImageEncoder(32)
@@ -159,8 +195,12 @@ class ImageEncoder(nn.Module):
         n_keypoints: int = 32,
         groups: int = 8,
         strides: tuple[int, ...] | None = None,
+        shift: int = 0,
     ) -> None:
         super().__init__()
+        if int(shift) < 0:
+            raise ValueError(f"shift must be >= 0 pixels, got {shift}")
+        self.shift = int(shift)
         strides = tuple(strides) if strides is not None else (2,) + (1,) * (len(channels) - 1)
         if len(strides) != len(channels) or min(strides, default=1) < 1:
             raise ValueError(f"strides must be one integer >= 1 per conv layer {tuple(channels)}, got {strides}")
@@ -185,9 +225,10 @@ class ImageEncoder(nn.Module):
                 f"images must be [B, n_obs_steps, {self.in_channels}, H, W], got {tuple(images.shape)}"
             )
         b, n = images.shape[:2]
-        x = images.flatten(0, 1)
-        x = x.float() / 255.0 if not torch.is_floating_point(x) else x
-        kp = self.keypoints(self.conv(x)).flatten(1)
+        x = images.float() / 255.0 if not torch.is_floating_point(images) else images
+        if self.training and self.shift:
+            x = random_shift(x, self.shift)
+        kp = self.keypoints(self.conv(x.flatten(0, 1))).flatten(1)
         return self.proj(kp).view(b, n, -1)
 
 

@@ -267,3 +267,17 @@ def test_cached_image_features_are_the_frozen_encoders_on_the_same_windows(demo_
     assert IMAGE_HISTORY in cached.sample(2).keys(True)
     with pytest.raises(ValueError, match="no images read"):
         DemoDataset(demo_root, "grasp_cube", seed=0).cache_image_features(policy.image_encoder)
+
+
+def test_cached_image_features_are_of_the_unshifted_frames(demo_root):
+    from ppl_rl.keys import IMAGE_FEATURES
+    from ppl_rl.modules.encoders import ImageEncoder
+
+    enc = ImageEncoder(32, shift=3).requires_grad_(False)  # in training mode: it would shift
+    plain = DemoDataset(demo_root, "grasp_cube", n_obs_steps=2, horizon=4, seed=3, with_image=True)
+    cached = DemoDataset(demo_root, "grasp_cube", n_obs_steps=2, horizon=4, seed=3, with_image=True)
+    cached.cache_image_features(enc, batch_size=7)
+    assert enc.training  # its mode given back
+    a, b = plain.sample(8), cached.sample(8)
+    with torch.no_grad():
+        assert torch.allclose(b[IMAGE_FEATURES], enc.eval()(a[IMAGE_HISTORY]), atol=1e-5)

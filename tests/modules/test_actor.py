@@ -120,6 +120,45 @@ def test_the_small_image_stem_reads_16_by_16_maps_with_fewer_flops():
         ImageEncoder(32, channels=(8, 8), strides=(2,))
 
 
+def test_random_shift_moves_every_frame_of_a_sample_by_one_offset_within_the_padding():
+    from ppl_rl.modules.encoders import random_shift
+
+    torch.manual_seed(0)
+    x = torch.rand(64, 2, 3, 12, 12)
+    assert random_shift(x, 0) is x
+    y = random_shift(x, 3, generator=torch.Generator().manual_seed(1))
+    assert y.shape == x.shape
+    padded = torch.nn.functional.pad(x.flatten(0, 1), (3, 3, 3, 3), mode="replicate").view(64, 2, 3, 18, 18)
+    offsets = set()
+    for b in range(64):  # each sample is one crop of its padded frames, the same for both frames
+        hits = [(i, j) for i in range(7) for j in range(7) if torch.equal(padded[b, :, :, i:i + 12, j:j + 12], y[b])]
+        assert hits, f"sample {b} is no crop of its padded frames"
+        offsets.add(hits[0])
+    assert len(offsets) > 10  # offsets drawn per sample, over the whole range
+    assert {i for i, _ in offsets} >= {0, 6} and {j for _, j in offsets} >= {0, 6}
+    assert torch.equal(y, random_shift(x, 3, generator=torch.Generator().manual_seed(1)))
+
+
+def test_image_shift_applies_in_training_mode_only():
+    frames = torch.randint(0, 255, (4, 2, 3, 32, 32), dtype=torch.uint8)
+    policy = _policy(image_shape=(3, 32, 32), image_shift=4)
+    enc = policy.image_encoder
+    assert enc.shift == 4
+    plain = ImageEncoder(32, shift=0)
+    plain.load_state_dict(ImageEncoder(32, shift=4).state_dict())  # same parameters, no shift
+    shifted = ImageEncoder(32, shift=4)
+    shifted.load_state_dict(plain.state_dict())
+    shifted.eval(), plain.eval()
+    assert torch.equal(shifted(frames), plain(frames))  # eval mode: the frames as they are
+    shifted.train()
+    torch.manual_seed(0)
+    assert not torch.allclose(shifted(frames), plain(frames))
+    with pytest.raises(ValueError, match="image_shift"):
+        _policy(image_shape=(3, 32, 32), image_shift=-1)
+    with pytest.raises(ValueError, match="shift"):
+        ImageEncoder(32, shift=-2)
+
+
 # ---------------------------------------------------------------- policy
 def test_config_validation():
     with pytest.raises(ValueError, match="n_action_steps"):
