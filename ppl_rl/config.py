@@ -222,15 +222,20 @@ class PromptConfig:
     #: adds keys and values to attend to; a weight delta changes what a layer computes from a
     #: token, which the decomposition found a new skill lacks (docs/PPL.md, section 5). An old
     #: skill's delta is made of its own frozen factors: scoped BWT stays exactly 0. PPL methods
-    #: with pre-trained prompts only; 0 (default): none.
-    delta_rank: int = field(default=0, metadata=LIFELONG_ONLY)
-    #: Learning rate of the weight-delta factors (Adam), the rate of LoRA's adapters.
-    delta_lr: float = field(default=1e-3, metadata=LIFELONG_ONLY)
+    #: with pre-trained prompts only; 0: none. ``None`` (default) resolves to
+    #: :data:`DEFAULT_DELTA_RANK` for those methods and to 0 for the others
+    #: (:func:`resolve_delta_rank`).
+    delta_rank: int | None = field(default=None, metadata=LIFELONG_ONLY)
+    #: Learning rate of the weight-delta factors (Adam); read only with weight deltas. ``None``
+    #: (default) resolves to :data:`DEFAULT_DELTA_LR` with weight deltas, and without them to
+    #: 1e-3, the value that the runs made before this default stored (so that they resume).
+    delta_lr: float | None = field(default=None, metadata=LIFELONG_ONLY)
     #: How a stage's components are weighted in its weight delta
-    #: (:data:`~ppl_rl.modules.prompt_pool.DELTA_MIXES`): ``alpha`` (default), by the components'
-    #: weights, which the query moves along an episode; ``mean``, ``1 / n`` each, a fixed change
-    #: per stage (docs/PPL.md, section 5).
-    delta_mix: str = field(default="alpha", metadata=LIFELONG_ONLY)
+    #: (:data:`~ppl_rl.modules.prompt_pool.DELTA_MIXES`): ``alpha``, by the components' weights,
+    #: which the query moves along an episode; ``mean``, ``1 / n`` each, a fixed change per stage
+    #: (docs/PPL.md, section 5). ``None`` (default) resolves to ``mean`` with weight deltas and to
+    #: ``alpha`` without.
+    delta_mix: str | None = field(default=None, metadata=LIFELONG_ONLY)
 
 
 @dataclass
@@ -332,6 +337,10 @@ class Config:
 #: resume or share the pre-training of a run made before.
 EARLIER_BUDGET: tuple[str, ...] = ("train.pretrain_steps=10000", "train.lifelong_steps=2000",
                                    "train.lr_backbone=1e-3", "train.lr_prompt=1e-3")
+#: PPL before its lifelong components carried weight deltas by default (``prompt.delta_rank``
+#: resolving to :data:`DEFAULT_DELTA_RANK`): every PPL figure made before, except the rows whose
+#: command names ``prompt.delta_rank``, needs this override too (any method accepts it).
+EARLIER_PPL: tuple[str, ...] = ("prompt.delta_rank=0",)
 
 #: Profile overrides, applied over the dataclass defaults (which are the ``default`` profile).
 #: ``default`` is sized by the learning curves of docs/LEARNING.md to finish in 25 minutes on
@@ -515,6 +524,43 @@ def resolve_state_encoder(cfg: Config) -> str:
     return "entity" if readable else "flat"
 
 
+#: Rank of the weight deltas a PPL lifelong stage's components carry when ``prompt.delta_rank`` is
+#: not given (docs/PPL.md, section 5: rank 2, mixed by ``1 / n``, at ``prompt.delta_lr=1e-2``).
+DEFAULT_DELTA_RANK = 2
+#: Learning rate of the weight deltas when ``prompt.delta_lr`` is not given (docs/PPL.md, section 5:
+#: 1e-2 against 1e-3, FWT 0.92 against 0.87 on the decomposition's three skills).
+DEFAULT_DELTA_LR = 1e-2
+
+
+def delta_methods(method: str) -> bool:
+    """Whether ``method`` reads weight deltas: the PPL methods with pre-trained prompts."""
+    return str(method).startswith("ppl") and method != "ppl_no_pretrain_prompts"
+
+
+def resolve_delta_rank(cfg: Config) -> int:
+    """``prompt.delta_rank`` if set, else :data:`DEFAULT_DELTA_RANK` for the methods that read
+    weight deltas (:func:`delta_methods`) and 0 for the others."""
+    if cfg.prompt.delta_rank is not None:
+        return cfg.prompt.delta_rank
+    return DEFAULT_DELTA_RANK if delta_methods(cfg.method) else 0
+
+
+def resolve_delta_mix(cfg: Config) -> str:
+    """``prompt.delta_mix`` if set, else ``mean`` with weight deltas and ``alpha`` (what a pool
+    without deltas holds) without."""
+    if cfg.prompt.delta_mix is not None:
+        return cfg.prompt.delta_mix
+    return "mean" if resolve_delta_rank(cfg) else "alpha"
+
+
+def resolve_delta_lr(cfg: Config) -> float:
+    """``prompt.delta_lr`` if set, else :data:`DEFAULT_DELTA_LR` with weight deltas and 1e-3 (not
+    read) without."""
+    if cfg.prompt.delta_lr is not None:
+        return cfg.prompt.delta_lr
+    return DEFAULT_DELTA_LR if resolve_delta_rank(cfg) else 1e-3
+
+
 def resolve_state_map(cfg: Config) -> bool:
     """``prompt.state_map`` if set, else true for the PPL methods (their lifelong components carry
     state maps) and false for the others."""
@@ -644,7 +690,7 @@ def check_prompt_config(q: PromptConfig, method: str) -> None:
     if q.delta_mix != "alpha" and not q.delta_rank:
         raise config_error("prompt.delta_mix", q.delta_mix,
                            "mixes weight deltas; set prompt.delta_rank > 0 as well, or leave it at alpha")
-    if q.delta_rank and (not method.startswith("ppl") or method == "ppl_no_pretrain_prompts"):
+    if q.delta_rank and not delta_methods(method):
         raise config_error("prompt.delta_rank", q.delta_rank,
                            "weight deltas belong to the prompt components that lifelong stages add; only the PPL "
                            f"methods with pre-trained prompts read it, not method={method}")
@@ -892,6 +938,9 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
     # flat / no maps, then validate_config names it).
     cfg.policy.state_encoder = resolve_state_encoder(cfg)  # type: ignore[arg-type]
     cfg.prompt.state_map = resolve_state_map(cfg)  # type: ignore[arg-type]
+    cfg.prompt.delta_mix = resolve_delta_mix(cfg)  # type: ignore[arg-type]  (these two read the rank unresolved)
+    cfg.prompt.delta_lr = resolve_delta_lr(cfg)  # type: ignore[arg-type]
+    cfg.prompt.delta_rank = resolve_delta_rank(cfg)  # type: ignore[arg-type]
     validate_config(cfg)  # type: ignore[arg-type]
     return cfg  # type: ignore[return-value]
 

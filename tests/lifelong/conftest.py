@@ -61,10 +61,12 @@ FAST = [
 ]
 #: Methods whose fast runs copy the pre-training of another's (same pre-training family): it
 #: is the same computation, run once.
-PRETRAIN_FROM = {"er": "lora", "ppl_delta": "ppl", "ppl_delta_mean": "ppl"}
-#: Fast runs of a method with other lifelong settings, by name: (method, overrides).
-VARIANTS = {"ppl_delta": ("ppl", ["prompt.delta_rank=2", "prompt.delta_lr=1e-2"]),
-            "ppl_delta_mean": ("ppl", ["prompt.delta_rank=2", "prompt.delta_lr=1e-2", "prompt.delta_mix=mean"])}
+PRETRAIN_FROM = {"er": "lora", "ppl_delta": "ppl", "ppl_prefix": "ppl"}
+#: Fast runs of a method with other lifelong settings, by name: (method, overrides). ``ppl`` is the
+#: default (weight deltas mixed by ``1 / n``); ``ppl_delta`` mixes them by the components' weights,
+#: ``ppl_prefix`` has none (the prompts and state maps of the earlier default).
+VARIANTS = {"ppl_delta": ("ppl", ["prompt.delta_mix=alpha"]),
+            "ppl_prefix": ("ppl", ["prompt.delta_rank=0"])}
 
 
 def comparable(results: dict) -> dict:

@@ -74,6 +74,8 @@ def _not_read(s, skill: str, mode: str) -> set[int]:
         # Chunk 0 is pre-training's, chunk i the i-th lifelong stage's.
         for plist in s.pool.chunk_lists:  # P, K, A and the state maps O
             out |= {p.data_ptr() for i, p in enumerate(plist) if i > learned}
+        for factors in (s.pool.DA, s.pool.DB):  # the weight deltas, keyed by their chunk
+            out |= {p.data_ptr() for c, p in factors.items() if int(c) > learned}
     return out
 
 

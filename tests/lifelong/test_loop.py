@@ -80,9 +80,11 @@ def test_ppl_scoped_bwt_is_exactly_zero(ppl_results):
 def test_ppl_lifelong_trains_only_new_components(ppl_results):
     stages = ppl_results["stages"]
     m_new, prompt = 2, load_config(SMOKE).prompt  # smoke profile: m_new = 2
-    # Prompt, key and attention vector, and the state map over the tabletop's state (prompt.state_map).
-    per_component = (2 * prompt.query_dim + load_config(SMOKE).policy.n_layers * prompt.prompt_length * 64
-                     + STATE_DIM**2)
+    # Prompt, key and attention vector, the state map over the tabletop's state (prompt.state_map)
+    # and the rank-r factors of the four self-attention projections of every layer (prompt.delta_rank).
+    n_layers = load_config(SMOKE).policy.n_layers
+    per_component = (2 * prompt.query_dim + n_layers * prompt.prompt_length * 64 + STATE_DIM**2
+                     + n_layers * 4 * 2 * prompt.delta_rank * 64)
     assert prompt.m_new == m_new
     for stage in stages[1:]:
         assert stage["trainable_parameters"] == m_new * per_component

@@ -47,14 +47,17 @@ def _restored(fast, method: str):
 
 
 @pytest.mark.parametrize(("method", "mode"), [("ppl", "scoped"), ("lora", "open"), ("ppl_delta", "scoped"),
-                                            ("ppl_delta_mean", "scoped")])
+                                            ("ppl_prefix", "scoped")])
 def test_old_skills_replay_exactly_after_the_last_stage(fast, method, mode):
-    # ppl_delta: PPL whose new components also carry self-attention weight deltas (prompt.delta_rank);
-    # ppl_delta_mean: the same deltas, each stage's a fixed mean of its components' (prompt.delta_mix=mean).
+    # ppl: the default, whose new components carry self-attention weight deltas, each stage's a
+    # fixed mean of its components' (prompt.delta_mix=mean); ppl_delta: the deltas mixed by the
+    # components' weights (alpha); ppl_prefix: no deltas (prompt.delta_rank=0).
     exp, strategy, results = _restored(fast, method)
-    if method.startswith("ppl_delta"):  # the deltas were trained: the old lifelong skill's is not zero
+    if method in ("ppl", "ppl_delta"):  # the deltas were trained: the old lifelong skill's is not zero
         assert strategy.pool.delta_chunks == [1, 2] and strategy.pool.DB["1"].abs().sum() > 0
-        assert strategy.pool.delta_mix == ("mean" if method == "ppl_delta_mean" else "alpha")
+        assert strategy.pool.delta_mix == ("alpha" if method == "ppl_delta" else "mean")
+    elif method == "ppl_prefix":
+        assert strategy.pool.delta_rank == 0 and strategy.pool.delta_chunks == []
     assert mode == strategy.learn_mode
     learned = entries_when_learned(results)
     last = results["skills"]["lifelong"][-1]

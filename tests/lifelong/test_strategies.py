@@ -34,8 +34,13 @@ def _batch(cfg, skill_id: int = 4) -> TensorDict:
     }, [B])
 
 
-def _strategy(method: str):
-    cfg = load_config(["profile=smoke", f"method={method}"])
+def _strategy(method: str, *overrides: str):
+    # PPL's prompts, maps and query without the weight deltas it carries by default, unless a test
+    # names them: the structure most tests here check (test_weight_deltas_* and
+    # test_ppl_defaults_carry_mean_mixed_weight_deltas check the deltas).
+    if not any(o.startswith("prompt.delta_rank=") for o in overrides):
+        overrides = ("prompt.delta_rank=0", *overrides)
+    cfg = load_config(["profile=smoke", f"method={method}", *overrides])
     return cfg, make_strategy(cfg, S, A, DT, _stats())
 
 
@@ -120,7 +125,7 @@ class _Windows:
 
 @pytest.mark.parametrize("placement", ["pre_proj", "post_proj", "pre_proj_raw"])
 def test_query_initialised_components_weigh_one_and_leave_the_policy_unchanged(placement):
-    cfg = load_config(["profile=smoke", "method=ppl", "prompt.new_init=query", f"prompt.placement={placement}"])
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "prompt.new_init=query", f"prompt.placement={placement}"])
     s = make_strategy(cfg, S, A, DT, _stats())
     s.setup_pretrain()
     s.register_skill("grasp_cube", 0)
@@ -150,7 +155,7 @@ def test_query_initialised_components_weigh_one_and_leave_the_policy_unchanged(p
 def test_post_proj_prompts_start_at_the_scale_of_the_projected_tokens():
     from ppl_rl.modules.attention import projection_rms
 
-    cfg = load_config(["profile=smoke", "method=ppl", "prompt.placement=post_proj"])
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "prompt.placement=post_proj"])
     s = make_strategy(cfg, S, A, DT, _stats())
     attn = [layer.self_attn for layer in s.policy.model.layers]
     rms = projection_rms(*(lin for a in attn for lin in (a.k_proj, a.v_proj)))
@@ -257,7 +262,7 @@ def test_lifelong_learning_rate_applies_to_what_a_new_skill_trains(method):
 
     expected = FINE_TUNE_LR if method in ("sequential", "er") else LIFELONG_LR[method]
     assert {g["lr"] for g in default} == {expected}
-    cfg2 = load_config(["profile=smoke", f"method={method}", "train.lr_lifelong=0.0123"])
+    cfg2 = load_config(["profile=smoke", f"method={method}", "prompt.delta_rank=0", "train.lr_lifelong=0.0123"])
     s2 = make_strategy(cfg2, S, A, DT, _stats())
     assert {g["lr"] for g in s2.setup_pretrain()} == set(pre.values())  # pre-training unchanged
     assert {g["lr"] for g in s2.setup_stage(1, "grasp_banana", 4)} == {0.0123}
@@ -329,7 +334,7 @@ def test_freezing_parameters_does_not_change_what_the_policy_computes(method):
     # rounding) for a non-contiguous input when the weight requires grad, even under no_grad;
     # a prefix prompt's halves are such an input. The default width (128) with prompts of 8
     # tokens takes the other path; the smoke width (64) does not.
-    cfg = load_config(["profile=smoke", f"method={method}", "policy.d_model=128"])
+    cfg = load_config(["profile=smoke", f"method={method}", "prompt.delta_rank=0", "policy.d_model=128"])
     s = make_strategy(cfg, S, A, DT, _stats())
     s.setup_pretrain()
     s.register_skill("grasp_cube", 0)
@@ -358,7 +363,7 @@ def test_freezing_parameters_does_not_change_what_the_policy_computes(method):
     ("final", ("policy.model.ln_f.", "policy.model.head.")),
 ])
 def test_unfreeze_diagnostic_trains_the_new_components_and_exactly_the_named_part(part, prefixes):
-    cfg = load_config(["profile=smoke", "method=ppl", f"prompt.unfreeze=[{part}]"])
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", f"prompt.unfreeze=[{part}]"])
     s = make_strategy(cfg, S, A, DT, _stats())
     s.setup_pretrain()
     s.register_skill("grasp_cube", 0)
@@ -374,7 +379,7 @@ def test_unfreeze_diagnostic_trains_the_new_components_and_exactly_the_named_par
 
 
 def test_unfreeze_backbone_trains_the_whole_policy_and_is_refused_outside_frozen_ppl():
-    cfg = load_config(["profile=smoke", "method=ppl", "prompt.unfreeze=[backbone]"])
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "prompt.unfreeze=[backbone]"])
     s = make_strategy(cfg, S, A, DT, _stats())
     s.setup_pretrain()
     s.register_skill("grasp_cube", 0)
@@ -389,7 +394,7 @@ def test_unfreeze_backbone_trains_the_whole_policy_and_is_refused_outside_frozen
 
 
 def test_state_maps_train_in_lifelong_stages_only_and_reach_the_policy():
-    cfg = load_config(["profile=smoke", "method=ppl", "prompt.state_map=true"])
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "prompt.state_map=true"])
     s = make_strategy(cfg, S, A, DT, _stats())
     groups = s.setup_pretrain()
     _, trainable = _grads(s, cfg, groups, skill_id=0)
@@ -408,7 +413,7 @@ def test_state_maps_train_in_lifelong_stages_only_and_reach_the_policy():
 
 
 def test_token_maps_train_in_lifelong_stages_only_and_reach_the_policy():
-    cfg = load_config(["profile=smoke", "method=ppl", "prompt.state_map=true", "prompt.token_map=true"])
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "prompt.state_map=true", "prompt.token_map=true"])
     s = make_strategy(cfg, S, A, DT, _stats())
     _, trainable = _grads(s, cfg, s.setup_pretrain(), skill_id=0)
     assert "pool.P.0" in trainable and not {"pool.O.0", "pool.T.0"} & trainable  # maps stay 0
@@ -430,7 +435,7 @@ def test_token_maps_train_in_lifelong_stages_only_and_reach_the_policy():
 def test_entity_state_encoder_gives_one_token_per_entity_and_step(method):
     from ppl_rl.envs.entities import tabletop_entities
 
-    cfg = load_config(["profile=smoke", f"method={method}", "policy.state_encoder=entity"])
+    cfg = load_config(["profile=smoke", f"method={method}", "prompt.delta_rank=0", "policy.state_encoder=entity"])
     s = make_strategy(cfg, S, A, DT, _stats())
     n_entities = len(tabletop_entities())
     assert s.policy.config.n_cond_tokens == cfg.policy.n_obs_steps * n_entities + 1
@@ -464,7 +469,7 @@ def test_condition_layers_take_prompts_and_lora_and_freeze_with_the_backbone():
     # policy.n_cond_layers: PPL's components carry one more prompt per condition layer; a stage
     # trains only them, and their prompts reach the loss through the condition layers; LoRA's
     # attention adapters cover the condition layers' self-attention too.
-    cfg = load_config(["profile=smoke", "method=ppl", "policy.n_cond_layers=1"])
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "policy.n_cond_layers=1"])
     s = make_strategy(cfg, S, A, DT, _stats())
     assert s.pool.n_layers == cfg.policy.n_layers + 1
     s.setup_pretrain()
@@ -502,6 +507,26 @@ def test_weight_deltas_train_with_the_new_components_at_their_own_rate():
     (delta_group,) = [g for g in groups if any(p is s.pool.DB["1"] for p in g["params"])]
     assert delta_group["lr"] == 5e-4 and len(delta_group["params"]) == 2
     for bad in (["method=lora", "prompt.delta_rank=2"], ["method=ppl_no_pretrain_prompts", "prompt.delta_rank=2"],
-                ["method=ppl", "prompt.delta_rank=-1"], ["method=ppl", "prompt.delta_mix=mean"]):
+                ["method=ppl", "prompt.delta_rank=-1"], ["method=ppl", "prompt.delta_rank=0", "prompt.delta_mix=mean"]):
         with pytest.raises(Exception, match="prompt.delta_rank"):
             load_config(bad)
+
+
+def test_ppl_defaults_carry_mean_mixed_weight_deltas():
+    # PPL's default lifelong components carry rank-2 weight deltas mixed by 1 / n at 1e-2
+    # (docs/PPL.md, section 5); the methods that read none resolve to none, and
+    # ppl_rl.config.EARLIER_PPL gives back the pool of the earlier figures.
+    from ppl_rl.config import EARLIER_PPL
+
+    for method in ("ppl", "ppl_text", "ppl_alg1"):
+        q = load_config([f"method={method}"]).prompt
+        assert (q.delta_rank, q.delta_mix, q.delta_lr) == (2, "mean", 1e-2)
+        assert load_config([f"method={method}", "prompt.delta_rank=2", "prompt.delta_lr=1e-2",
+                            "prompt.delta_mix=mean"]) == load_config([f"method={method}"])
+    for method in ("sequential", "er", "lora", "ppl_no_pretrain_prompts"):
+        q = load_config([f"method={method}"]).prompt
+        assert (q.delta_rank, q.delta_mix, q.delta_lr) == (0, "alpha", 1e-3)
+    q = load_config(["method=ppl", *EARLIER_PPL]).prompt
+    assert (q.delta_rank, q.delta_mix, q.delta_lr) == (0, "alpha", 1e-3)  # what runs made before stored
+    assert load_config(["method=ppl", "prompt.delta_rank=1"]).prompt.delta_mix == "mean"
+    assert load_config(["method=ppl", "prompt.delta_mix=alpha"]).prompt.delta_rank == 2
