@@ -257,7 +257,7 @@ class BaselineConfig:
 @dataclass
 class TrainConfig:
     batch_size: int = 64
-    #: 5000 pre-training steps at 3e-3 and 1000 steps per new skill (the earlier default, with
+    #: 5000 pre-training steps at 3e-3 (PPL's prompts at 1e-3) and 1000 steps per new skill (the earlier default, with
     #: which every figure of docs/RESULTS.md and docs/PPL.md was made: 10000 and 2000 at 1e-3,
     #: :data:`EARLIER_BUDGET`), so that the default main job fits 25 minutes on 2 cores; its
     #: quality against the earlier budget is measured in docs/LEARNING.md, section 2.
@@ -268,8 +268,11 @@ class TrainConfig:
     #: et al., RSS 2023): at an earlier budget (2000 steps, batch 32) PPL's mean pre-training
     #: success was 0.33 with 1e-3 against 0.08 with 1e-4 (20 episodes per skill).
     lr_backbone: float = 3e-3
-    #: Pre-training rate of PPL's prompt components and query.
-    lr_prompt: float = 3e-3
+    #: Pre-training rate of PPL's prompt components and query. 1e-3: at 3e-3 (with the backbone's
+    #: 3e-3) PPL's pre-training of seed 1 diverged after about 800 steps (loss 0.04 up to 0.07-0.14,
+    #: success 0.02) while seed 0's did not; at 1e-3 seed 1's trains as seed 0's (docs/LEARNING.md,
+    #: section 2).
+    lr_prompt: float = 1e-3
     #: Learning rate of every parameter a lifelong stage trains (the whole backbone for
     #: ``sequential``/``er``, the new adapter for ``lora``, the new components for PPL), for every
     #: method. ``None``: the method's own, :data:`LIFELONG_LR` (:data:`FINE_TUNE_LR` for the others),

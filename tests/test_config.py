@@ -83,4 +83,4 @@ def test_the_earlier_budget_overrides_give_the_budget_of_the_committed_figures()
     assert t.lr_lifelong == 1e-3  # fine-tuning's rate, then as now
     a, b = (flatten_config(OmegaConf.to_container(c)) for c in (now, then))
     assert {k for k in a if a[k] != b[k]} == {"train.pretrain_steps", "train.lifelong_steps",
-                                              "train.lr_backbone", "train.lr_prompt"}
+                                              "train.lr_backbone"}  # train.lr_prompt: 1e-3 then as now
