@@ -257,10 +257,10 @@ class BaselineConfig:
 @dataclass
 class TrainConfig:
     batch_size: int = 64
-    #: 5000 pre-training steps at 3e-3 (PPL's prompts at 1e-3) and 1000 steps per new skill (the earlier default, with
-    #: which every figure of docs/RESULTS.md and docs/PPL.md was made: 10000 and 2000 at 1e-3,
-    #: :data:`EARLIER_BUDGET`), so that the default main job fits 25 minutes on 2 cores; its
-    #: quality against the earlier budget is measured in docs/LEARNING.md, section 2.
+    #: 5000 pre-training steps at 3e-3 (PPL's prompts at 1e-3) and 1000 steps per new skill (the
+    #: earlier default, with which every figure of docs/RESULTS.md and docs/PPL.md was made: 10000
+    #: and 2000 at 1e-3, :data:`EARLIER_BUDGET`), so that the default main job fits 25 minutes on
+    #: 2 cores; its quality against the earlier budget is measured in docs/LEARNING.md, section 2.
     pretrain_steps: int = 5000
     lifelong_steps: int = field(default=1000, metadata=LIFELONG_ONLY)
     #: Pre-training rate of the backbone. 3e-3: one skill reached at 3000 steps what 1e-3 reached

@@ -125,7 +125,8 @@ class _Windows:
 
 @pytest.mark.parametrize("placement", ["pre_proj", "post_proj", "pre_proj_raw"])
 def test_query_initialised_components_weigh_one_and_leave_the_policy_unchanged(placement):
-    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "prompt.new_init=query", f"prompt.placement={placement}"])
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "prompt.new_init=query",
+                       f"prompt.placement={placement}"])
     s = make_strategy(cfg, S, A, DT, _stats())
     s.setup_pretrain()
     s.register_skill("grasp_cube", 0)
@@ -413,7 +414,8 @@ def test_state_maps_train_in_lifelong_stages_only_and_reach_the_policy():
 
 
 def test_token_maps_train_in_lifelong_stages_only_and_reach_the_policy():
-    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "prompt.state_map=true", "prompt.token_map=true"])
+    cfg = load_config(["profile=smoke", "method=ppl", "prompt.delta_rank=0", "prompt.state_map=true",
+                       "prompt.token_map=true"])
     s = make_strategy(cfg, S, A, DT, _stats())
     _, trainable = _grads(s, cfg, s.setup_pretrain(), skill_id=0)
     assert "pool.P.0" in trainable and not {"pool.O.0", "pool.T.0"} & trainable  # maps stay 0
