@@ -347,8 +347,8 @@ EARLIER_PPL: tuple[str, ...] = ("prompt.delta_rank=0",)
 
 #: Profile overrides, applied over the dataclass defaults (which are the ``default`` profile).
 #: ``default`` is sized by the learning curves of docs/LEARNING.md to finish in 25 minutes on
-#: a 2-core CPU (batched evaluation): batch 64, 5000 pre-training steps at 3e-3 (about 20 passes
-#: over each pre-training skill's windows) and 1000 steps per new skill, FWT checkpoints at half
+#: a 2-core CPU (batched evaluation): batch 64, 5000 pre-training steps at 3e-3, PPL's prompts at
+#: 1e-3 (about 20 passes over each pre-training skill's windows) and 1000 steps per new skill, FWT checkpoints at half
 #: and end of each stage, 50 evaluation episodes per entry. ``full`` and ``gpu`` keep the earlier
 #: recipe (pre-training at 1e-3) with longer budgets and FWT checkpoints every quarter.
 #: The ``smoke`` profile's two pre-training and two lifelong skills per suite (the tabletop's are
@@ -941,9 +941,9 @@ def load_config(overrides: Sequence[str] | None = None, **kwargs: Any) -> Config
     # flat / no maps, then validate_config names it).
     cfg.policy.state_encoder = resolve_state_encoder(cfg)  # type: ignore[arg-type]
     cfg.prompt.state_map = resolve_state_map(cfg)  # type: ignore[arg-type]
-    cfg.prompt.delta_mix = resolve_delta_mix(cfg)  # type: ignore[arg-type]  (these two read the rank unresolved)
-    cfg.prompt.delta_lr = resolve_delta_lr(cfg)  # type: ignore[arg-type]
     cfg.prompt.delta_rank = resolve_delta_rank(cfg)  # type: ignore[arg-type]
+    cfg.prompt.delta_mix = resolve_delta_mix(cfg)  # type: ignore[arg-type]
+    cfg.prompt.delta_lr = resolve_delta_lr(cfg)  # type: ignore[arg-type]
     validate_config(cfg)  # type: ignore[arg-type]
     return cfg  # type: ignore[return-value]
 
