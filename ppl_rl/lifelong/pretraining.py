@@ -25,9 +25,11 @@ LIFELONG_ONLY_KEYS = lifelong_only_keys()
 
 
 def pretraining_settings(config: dict) -> dict:
-    """The settings a run's pre-training depends on, flattened, with its pre-training family."""
-    flat = {k: v for k, v in flatten_config(config).items() if k not in LIFELONG_ONLY_KEYS}
+    """The settings a run's pre-training depends on, flattened, with its pre-training family
+    (without those the family never reads, :attr:`~ppl_rl.lifelong.strategies.Strategy.pretrain_unread`)."""
     method = config.get("method")
+    unread = set(STRATEGIES[method].pretrain_unread) if method in STRATEGIES else set()
+    flat = {k: v for k, v in flatten_config(config).items() if k not in LIFELONG_ONLY_KEYS and k not in unread}
     # A method this package no longer has is its own family (it matches only itself).
     flat["pretraining"] = STRATEGIES[method].pretrain_family if method in STRATEGIES else method
     return flat

@@ -308,6 +308,11 @@ def test_pretraining_families_and_strategy_lookup():
     families = {pretraining_settings({"method": m})["pretraining"] for m in ("multitask", "sequential", "er", "lora")}
     assert families == {"multitask"}
     assert pretraining_settings({"method": "gone"})["pretraining"] == "gone"  # a method no longer here
+    # The prompts' rate is a pre-training setting only where prompts pre-train.
+    for method, reads in [("sequential", False), ("er", False), ("moe", False), ("ppl_no_pretrain_prompts", False),
+                          ("ppl", True), ("ppl_text", True), ("ppl_alg1", True)]:
+        settings = pretraining_settings({"method": method, "train": {"lr_prompt": 3e-3, "lr_backbone": 3e-3}})
+        assert ("train.lr_prompt" in settings) is reads and "train.lr_backbone" in settings, method
     assert all(strategy_class(m) is cls for m, cls in STRATEGIES.items())
     with pytest.raises(ValueError, match="valid: multitask, moe"):
         strategy_class("ewc")

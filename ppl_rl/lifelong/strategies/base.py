@@ -73,6 +73,9 @@ class Strategy(abc.ABC):
     #: parameters), so a run may copy the pre-training of another (``pretrain_from``); the plain
     #: backbone's pre-training is ``multitask``'s.
     pretrain_family = "multitask"
+    #: Settings this family's pre-training never reads (``pretrain_from`` ignores them): the plain
+    #: backbone pre-trains no prompts, so not their learning rate.
+    pretrain_unread: ClassVar[tuple[str, ...]] = ("train.lr_prompt",)
     #: Whether the method has a lifelong stage.
     lifelong = False
     #: Whether the method uses primitive prompts.

@@ -31,6 +31,7 @@ class PPLStrategy(Strategy):
 
     name = "ppl"
     pretrain_family = "ppl"
+    pretrain_unread = ()
     lifelong = True
     uses_prompts = True
     query_type = "text_flow"
@@ -205,6 +206,7 @@ class PPLNoPretrainStrategy(PPLStrategy):
 
     name = "ppl_no_pretrain_prompts"
     pretrain_family = "ppl_no_pretrain_prompts"
+    pretrain_unread = ("train.lr_prompt",)
     pretrain_prompts = False
 
 
