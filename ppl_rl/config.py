@@ -271,7 +271,8 @@ class TrainConfig:
     #: Pre-training rate of PPL's prompt pool (components, keys, attention vectors; the query
     #: network trains with the backbone, at ``lr_backbone``). 1e-3: at 3e-3 PPL's pre-training of
     #: seed 1 diverged after about 800 steps (loss 0.04 up to 0.07-0.14, success 0.02) while seed
-    #: 0's did not; at 1e-3 seed 1's trains as seed 0's (docs/LEARNING.md, section 2).
+    #: 0's did not; at 1e-3 seed 1's trains as seed 0's (0.82), at 2e-3 stably too but no better
+    #: (0.75; docs/LEARNING.md, section 2).
     lr_prompt: float = 1e-3
     #: Learning rate of every parameter a lifelong stage trains (the whole backbone for
     #: ``sequential``/``er``, the new adapter for ``lora``, the new components for PPL), for every
