@@ -12,6 +12,8 @@ the datasets are built by :class:`~ppl_rl.lifelong.data.SkillData`, the strategi
 
 from __future__ import annotations
 
+import logging
+
 import math
 from collections.abc import Sequence
 from functools import partial
@@ -127,6 +129,9 @@ OPTIMIZER_IMPLS = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for-
 def make_optimizer(groups: Sequence[dict[str, Any]], cfg: Config, total_steps: int, impl: str = "fused"):
     """AdamW over the strategy's parameter groups and a warm-up + cosine schedule (diffusers').
 
+    The warm-up lasts ``train.warmup_steps``, at most a tenth of ``total_steps`` (so a lifelong
+    stage of 1000 steps warms up for at most 100); a shortened warm-up is logged.
+
     Args:
         groups: the strategy's parameter groups.
         cfg: the experiment configuration (weight decay, warm-up).
@@ -144,6 +149,9 @@ def make_optimizer(groups: Sequence[dict[str, Any]], cfg: Config, total_steps: i
         raise ValueError("nothing to train: the strategy returned no trainable parameter")
     optimizer = torch.optim.AdamW(groups, weight_decay=cfg.train.weight_decay, **OPTIMIZER_IMPLS[impl])
     warmup = min(cfg.train.warmup_steps, max(total_steps // 10, 0))
+    if warmup < cfg.train.warmup_steps:
+        logging.getLogger(__name__).info("warm-up of %d steps, a tenth of the %d-step schedule (train.warmup_steps=%d)",
+                                         warmup, total_steps, cfg.train.warmup_steps)
     scheduler = get_cosine_schedule_with_warmup(optimizer, warmup, max(total_steps, 1))
     return optimizer, scheduler
 

@@ -283,6 +283,8 @@ class TrainConfig:
     #: stages beside the new components (Algorithm 1: "update p and model parameters").
     lr_lifelong_backbone: float = field(default=1e-4, metadata=LIFELONG_ONLY)
     weight_decay: float = 1e-6
+    #: Linear warm-up of every schedule (pre-training and each lifelong stage), at most a tenth of
+    #: the schedule's steps (:func:`ppl_rl.builders.make_optimizer` logs when it shortens it).
     warmup_steps: int = 100
     grad_clip: float = 1.0
 

@@ -84,3 +84,26 @@ def test_the_earlier_budget_overrides_give_the_budget_of_the_committed_figures()
     a, b = (flatten_config(OmegaConf.to_container(c)) for c in (now, then))
     assert {k for k in a if a[k] != b[k]} == {"train.pretrain_steps", "train.lifelong_steps",
                                               "train.lr_backbone"}  # train.lr_prompt: 1e-3 then as now
+
+
+def test_warmup_is_at_most_a_tenth_of_the_schedule_and_says_so(caplog):
+    import logging
+
+    import torch
+
+    from ppl_rl.builders import make_optimizer
+
+    p = torch.nn.Parameter(torch.zeros(3))
+    cfg = load_config(["train.warmup_steps=500"])
+    with caplog.at_level(logging.INFO, logger="ppl_rl.builders"):
+        _, full = make_optimizer([{"params": [p], "lr": 1e-3}], cfg, 5000)
+        assert not caplog.records  # 500 of 5000 steps: as asked
+        _, short = make_optimizer([{"params": [p], "lr": 1e-3}], cfg, 1000)
+    assert "warm-up of 100 steps" in caplog.text and "train.warmup_steps=500" in caplog.text
+    for scheduler, warmup in ((full, 500), (short, 100)):
+        lrs = []
+        for _ in range(warmup + 1):
+            lrs.append(scheduler.get_last_lr()[0])
+            scheduler.optimizer.step()
+            scheduler.step()
+        assert lrs[warmup] == 1e-3 and lrs[warmup - 1] < 1e-3  # the peak is reached at the warm-up's end
