@@ -126,7 +126,8 @@ def demo_root(cfg: Config, run_dir: Path) -> Path:
 OPTIMIZER_IMPLS = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for-loop": {"foreach": False}}
 
 
-def make_optimizer(groups: Sequence[dict[str, Any]], cfg: Config, total_steps: int, impl: str = "fused"):
+def make_optimizer(groups: Sequence[dict[str, Any]], cfg: Config, total_steps: int, impl: str = "fused",
+                   cycles: float = 0.5):
     """AdamW over the strategy's parameter groups and a warm-up + cosine schedule (diffusers').
 
     The warm-up lasts ``train.warmup_steps``, at most a tenth of ``total_steps`` (so a lifelong
@@ -139,6 +140,7 @@ def make_optimizer(groups: Sequence[dict[str, Any]], cfg: Config, total_steps: i
         impl: AdamW implementation, a key of :data:`OPTIMIZER_IMPLS`. ``fused`` (one kernel for
             all parameters) by measurement: ``python benchmarks/bench_train.py`` prints the
             optimizer time of each.
+        cycles: cycles of the cosine (diffusers' ``num_cycles``; 0.5: from the peak to 0).
     """
     from diffusers.optimization import get_cosine_schedule_with_warmup
 
@@ -152,7 +154,7 @@ def make_optimizer(groups: Sequence[dict[str, Any]], cfg: Config, total_steps: i
     if warmup < cfg.train.warmup_steps:
         logging.getLogger(__name__).info("warm-up of %d steps, a tenth of the %d-step schedule (train.warmup_steps=%d)",
                                          warmup, total_steps, cfg.train.warmup_steps)
-    scheduler = get_cosine_schedule_with_warmup(optimizer, warmup, max(total_steps, 1))
+    scheduler = get_cosine_schedule_with_warmup(optimizer, warmup, max(total_steps, 1), num_cycles=cycles)
     return optimizer, scheduler
 
 

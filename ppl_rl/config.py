@@ -286,6 +286,13 @@ class TrainConfig:
     #: Linear warm-up of every schedule (pre-training and each lifelong stage), at most a tenth of
     #: the schedule's steps (:func:`ppl_rl.builders.make_optimizer` logs when it shortens it).
     warmup_steps: int = 100
+    #: Cycles of the cosine learning-rate schedule of each lifelong stage (diffusers'
+    #: ``num_cycles``): 0.5 decays from the peak to 0 over the stage, 0.25 to half the peak (what
+    #: the first half of a stage twice as long sees). 0.5 by default, the schedule every committed
+    #: result was made with; at seed 0, PPL's checkpoint after 1000 steps of a 2000-step stage
+    #: (the schedule 0.25 approximates) learned the five skills to 0.94 against 0.86 after a
+    #: 1000-step stage (docs/PPL.md, section 5).
+    lifelong_cosine_cycles: float = field(default=0.5, metadata=LIFELONG_ONLY)
     grad_clip: float = 1.0
 
 
@@ -739,6 +746,8 @@ def check_train_config(t: TrainConfig) -> None:
     check_float("train.lr_lifelong_backbone", t.lr_lifelong_backbone, 0.0, lo_open=True)
     check_float("train.weight_decay", t.weight_decay, 0.0)
     check_int("train.warmup_steps", t.warmup_steps, 0)
+    # Above half a cycle the rate would rise again within the stage.
+    check_float("train.lifelong_cosine_cycles", t.lifelong_cosine_cycles, 0.0, 0.5, lo_open=True)
     # 0 would not switch clipping off: clip_grad_norm_ would scale every gradient to zero.
     check_float("train.grad_clip", t.grad_clip, 0.0, lo_open=True)
 
@@ -784,6 +793,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "env.max_episode_steps": None,
     "policy.image_encoder": "dp",
     "policy.image_shift": 0,
+    "train.lifelong_cosine_cycles": 0.5,
 }
 
 

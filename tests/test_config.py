@@ -107,3 +107,24 @@ def test_warmup_is_at_most_a_tenth_of_the_schedule_and_says_so(caplog):
             scheduler.optimizer.step()
             scheduler.step()
         assert lrs[warmup] == 1e-3 and lrs[warmup - 1] < 1e-3  # the peak is reached at the warm-up's end
+
+
+def test_lifelong_cosine_cycles_shape_the_stage_schedule_only():
+    import torch
+
+    from ppl_rl.builders import make_optimizer
+
+    cfg = load_config(["train.lifelong_cosine_cycles=0.25"])
+    assert cfg.train.lifelong_cosine_cycles == 0.25 and "train.lifelong_cosine_cycles" in lifelong_only_keys()
+    p = torch.nn.Parameter(torch.zeros(3))
+    ends = {}
+    for cycles in (0.5, 0.25):
+        _, scheduler = make_optimizer([{"params": [p], "lr": 1e-3}], cfg, 1000, cycles=cycles)
+        for _ in range(1000):
+            scheduler.optimizer.step()
+            scheduler.step()
+        ends[cycles] = scheduler.get_last_lr()[0]
+    assert ends[0.5] == pytest.approx(0.0, abs=1e-12) and ends[0.25] == pytest.approx(5e-4)
+    for bad in ("0", "0.75"):
+        with pytest.raises(ConfigError, match="train.lifelong_cosine_cycles"):
+            load_config([f"train.lifelong_cosine_cycles={bad}"])

@@ -110,7 +110,8 @@ class PhaseTrainer:
         from ppl_rl.modules.actor import EMA
 
         cfg, s, ctx = self.cfg, strategy, self.ctx
-        optimizer, scheduler = make_optimizer(groups, cfg, total_steps)
+        cycles = 0.5 if eval_skill is None else cfg.train.lifelong_cosine_cycles  # pre-training decays to 0
+        optimizer, scheduler = make_optimizer(groups, cfg, total_steps, cycles=cycles)
         step_loss = s.loss
         if ctx.enabled:  # DDP over what the phase trains; this rank's shard of every batch
             trainable = [p for g in optimizer.param_groups for p in g["params"]]
