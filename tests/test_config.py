@@ -30,6 +30,7 @@ def test_lifelong_only_keys_are_the_marked_fields():
         "eval.videos", "eval.n_envs", "eval.workers", "eval.test_episodes", "eval.test_seed",
         "prompt.unfreeze", "baseline.lora_targets", "prompt.state_map", "prompt.state_map_mix",
         "prompt.token_map", "prompt.token_map_lr", "prompt.delta_rank", "prompt.delta_lr", "prompt.delta_mix",
+        "train.lifelong_cosine_cycles",
     )
     assert set(LIFELONG_ONLY_KEYS) == set(lifelong_only_keys()) == set(by_hand)
     assert len(LIFELONG_ONLY_KEYS) == len(by_hand)
