@@ -13,7 +13,6 @@ the datasets are built by :class:`~ppl_rl.lifelong.data.SkillData`, the strategi
 from __future__ import annotations
 
 import logging
-
 import math
 from collections.abc import Sequence
 from functools import partial
