@@ -288,11 +288,13 @@ class TrainConfig:
     warmup_steps: int = 100
     #: Cycles of the cosine learning-rate schedule of each lifelong stage (diffusers'
     #: ``num_cycles``): 0.5 decays from the peak to 0 over the stage, 0.25 to half the peak (what
-    #: the first half of a stage twice as long sees). 0.5 by default, the schedule every committed
-    #: result was made with; at seed 0, PPL's checkpoint after 1000 steps of a 2000-step stage
-    #: (the schedule 0.25 approximates) learned the five skills to 0.94 against 0.86 after a
-    #: 1000-step stage (docs/PPL.md, section 5).
-    lifelong_cosine_cycles: float = field(default=0.5, metadata=LIFELONG_ONLY)
+    #: the first half of a stage twice as long sees). 0.25: from the main job's pre-training (seed
+    #: 0), scoped PPL's 1000-step stages learned the five skills to FWT 0.92 (test 0.89) against
+    #: 0.86 (0.81) with the cosine to 0, +0.060 [+0.016, +0.104]; sequential fine-tuning, LoRA and
+    #: ER with it: 0.98 / 0.88 / 0.95 against 0.99 / 0.86 / 0.96 (docs/PPL.md, section 5). Every
+    #: figure made before needs ``train.lifelong_cosine_cycles=0.5`` (:data:`EARLIER_SCHEDULE`);
+    #: the ``full`` and ``gpu`` profiles keep 0.5 (not measured at their budgets).
+    lifelong_cosine_cycles: float = field(default=0.25, metadata=LIFELONG_ONLY)
     grad_clip: float = 1.0
 
 
@@ -348,8 +350,11 @@ class Config:
 #: The default profile's training budget before it was cut to fit 25 minutes: every figure of
 #: docs/RESULTS.md and docs/PPL.md was made with it. Give these overrides to reproduce one, or to
 #: resume or share the pre-training of a run made before.
+#: Lifelong stages before their cosine stopped at half the peak (``train.lifelong_cosine_cycles``):
+#: every figure made before, on every suite and method, needs this override too.
+EARLIER_SCHEDULE: tuple[str, ...] = ("train.lifelong_cosine_cycles=0.5",)
 EARLIER_BUDGET: tuple[str, ...] = ("train.pretrain_steps=10000", "train.lifelong_steps=2000",
-                                   "train.lr_backbone=1e-3", "train.lr_prompt=1e-3")
+                                   "train.lr_backbone=1e-3", "train.lr_prompt=1e-3", *EARLIER_SCHEDULE)
 #: PPL before its lifelong components carried weight deltas by default (``prompt.delta_rank``
 #: resolving to :data:`DEFAULT_DELTA_RANK`): every PPL figure made before, except the rows whose
 #: command names ``prompt.delta_rank``, needs this override too (any method accepts it).
@@ -393,7 +398,7 @@ PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
     "full": {
         "data": {"pretrain_episodes": 200, "lifelong_episodes": 50},
         "train": {"batch_size": 64, "pretrain_steps": 20000, "lifelong_steps": 5000, "lr_backbone": 1e-3,
-                  "lr_prompt": 1e-3},
+                  "lr_prompt": 1e-3, "lifelong_cosine_cycles": 0.5},
         "eval": {"episodes": 50, "checkpoints_per_stage": 4},
     },
     "gpu": {
@@ -401,7 +406,7 @@ PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
         "data": {"pretrain_episodes": 200, "lifelong_episodes": 50},
         "policy": {"n_layers": 8, "d_model": 256, "n_heads": 8},
         "train": {"batch_size": 256, "pretrain_steps": 50000, "lifelong_steps": 10000, "lr_backbone": 1e-3,
-                  "lr_prompt": 1e-3},
+                  "lr_prompt": 1e-3, "lifelong_cosine_cycles": 0.5},
         "eval": {"episodes": 50, "checkpoints_per_stage": 4},
     },
 }

@@ -84,7 +84,8 @@ def test_the_earlier_budget_overrides_give_the_budget_of_the_committed_figures()
     assert t.lr_lifelong == 1e-3  # fine-tuning's rate, then as now
     a, b = (flatten_config(OmegaConf.to_container(c)) for c in (now, then))
     assert {k for k in a if a[k] != b[k]} == {"train.pretrain_steps", "train.lifelong_steps",
-                                              "train.lr_backbone"}  # train.lr_prompt: 1e-3 then as now
+                                              "train.lr_backbone",  # train.lr_prompt: 1e-3 then as now
+                                              "train.lifelong_cosine_cycles"}  # EARLIER_SCHEDULE
 
 
 def test_warmup_is_at_most_a_tenth_of_the_schedule_and_says_so(caplog):
@@ -115,8 +116,14 @@ def test_lifelong_cosine_cycles_shape_the_stage_schedule_only():
 
     from ppl_rl.builders import make_optimizer
 
-    cfg = load_config(["train.lifelong_cosine_cycles=0.25"])
+    from ppl_rl.config import ADDED_SETTINGS, EARLIER_SCHEDULE
+
+    cfg = load_config([])
     assert cfg.train.lifelong_cosine_cycles == 0.25 and "train.lifelong_cosine_cycles" in lifelong_only_keys()
+    # The figures made before, the longer profiles and runs made before the setting: the cosine to 0.
+    for overrides in (list(EARLIER_SCHEDULE), ["profile=full"], ["profile=gpu", "device=cpu"]):
+        assert load_config(overrides).train.lifelong_cosine_cycles == 0.5, overrides
+    assert ADDED_SETTINGS["train.lifelong_cosine_cycles"] == 0.5
     p = torch.nn.Parameter(torch.zeros(3))
     ends = {}
     for cycles in (0.5, 0.25):

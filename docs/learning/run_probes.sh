@@ -8,7 +8,8 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 py=${PY:-.venv/bin/python}
 common=(method=sequential "data.pretrain_skills=[push_pot_handle]" "data.lifelong_skills=[place_cube_on_plate]"
-        train.pretrain_steps=200 train.lr_backbone=1e-3 eval.episodes=50 eval.checkpoints_per_stage=4 "prompt.modes=[open]")
+        train.pretrain_steps=200 train.lr_backbone=1e-3 eval.episodes=50 eval.checkpoints_per_stage=4 "prompt.modes=[open]"
+        train.lifelong_cosine_cycles=0.5)  # the stages' cosine to 0, as when the curves were made
 declare -A probe=(
   # state normalised with the pre-training demos' range (policy.state_bounds=data, the earlier default)
   [sample_lr1e-3_b64]="policy.state_bounds=data policy.prediction_type=sample train.lr_lifelong=1e-3 train.batch_size=64 train.lifelong_steps=4000"

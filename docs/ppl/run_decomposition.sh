@@ -29,9 +29,9 @@ declare -A probe
 # The training budget every row was made with (the default profile's before 5000 / 1000 steps at
 # 3e-3; ppl_rl.config.EARLIER_BUDGET), and PPL as it was then: no weight deltas unless a row names
 # them, mixed by the components' weights where it does (ppl_rl.config.EARLIER_PPL; the later
-# override of a row wins).
+# override of a row wins); stages whose cosine decays to 0 (ppl_rl.config.EARLIER_SCHEDULE).
 earlier=(train.pretrain_steps=10000 train.lifelong_steps=2000 train.lr_backbone=1e-3 train.lr_prompt=1e-3
-         prompt.delta_rank=0 prompt.delta_mix=alpha)
+         prompt.delta_rank=0 prompt.delta_mix=alpha train.lifelong_cosine_cycles=0.5)
 case $set_name in
 flat)
   out=${OUT:-runs/decomp}

@@ -15,9 +15,10 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 py=${PY:-.venv/bin/python}
 source=$1; shift
-# (and PPL without the weight deltas it now carries by default: ppl_rl.config.EARLIER_PPL)
+# (and PPL without the weight deltas it now carries by default: ppl_rl.config.EARLIER_PPL; stages whose
+# cosine decays to 0: ppl_rl.config.EARLIER_SCHEDULE)
 two=("data.lifelong_skills=[grasp_banana,place_cube_on_plate]" "prompt.modes=[scoped]" train.lifelong_steps=2000
-     train.lr_backbone=1e-3 train.lr_prompt=1e-3 prompt.delta_rank=0)
+     train.lr_backbone=1e-3 train.lr_prompt=1e-3 prompt.delta_rank=0 train.lifelong_cosine_cycles=0.5)
 # the source's pre-training settings (the default profile's when it ran)
 copy="prompt.placement=pre_proj_raw train.pretrain_steps=10000 pretrain_from=$source"
 # the placement probes: their own 2000-step pre-training, then grasp_banana only (the later override wins)
