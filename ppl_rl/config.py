@@ -347,12 +347,13 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
+#: Lifelong stages before their cosine stopped at half the peak (``train.lifelong_cosine_cycles``):
+#: every figure made before docs/RESULTS.md's Part S, on every suite and method, needs this
+#: override too (:data:`EARLIER_BUDGET` includes it).
+EARLIER_SCHEDULE: tuple[str, ...] = ("train.lifelong_cosine_cycles=0.5",)
 #: The default profile's training budget before it was cut to fit 25 minutes: every figure of
 #: docs/RESULTS.md and docs/PPL.md was made with it. Give these overrides to reproduce one, or to
 #: resume or share the pre-training of a run made before.
-#: Lifelong stages before their cosine stopped at half the peak (``train.lifelong_cosine_cycles``):
-#: every figure made before, on every suite and method, needs this override too.
-EARLIER_SCHEDULE: tuple[str, ...] = ("train.lifelong_cosine_cycles=0.5",)
 EARLIER_BUDGET: tuple[str, ...] = ("train.pretrain_steps=10000", "train.lifelong_steps=2000",
                                    "train.lr_backbone=1e-3", "train.lr_prompt=1e-3", *EARLIER_SCHEDULE)
 #: PPL before its lifelong components carried weight deltas by default (``prompt.delta_rank``
